@@ -1,0 +1,1 @@
+"""The policy store: versioned, immutable, SQL-indexed policies with aliases, lineage and audit."""

@@ -1,0 +1,1 @@
+"""The offline side of coexist: environments, PPO, impact-aware interaction policies, goal inference."""

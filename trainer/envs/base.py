@@ -1,0 +1,79 @@
+"""What every coexist environment offers beyond PettingZoo's ParallelEnv: goals and the three views.
+
+The framework needs three observation views of one world state (DESIGN.md, "The blending rule"):
+
+- the *task* view: what an agent sees for its own task policy;
+- the *interaction* view: the focal agent paired with one given other agent, the input of the
+  interaction policy that learns how the focal agent's actions help that other agent;
+- the *goal-inference* view: what the GI model sees of another agent, its own view stacked over
+  its last ``GI_HISTORY`` steps, oldest first.
+
+Simulators and robots call these to build the service's per-step request, so their shapes are
+part of the environment's declared interface (``observation_shapes``) and are registered in the
+policy store with the environment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+GI_HISTORY = 3
+"""How many of another agent's last observations the goal-inference model sees (the paper's s_t, s_{t-1}, s_{t-2})."""
+
+VIEWS = ("task", "interaction", "goal_inference")
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """The declared interface of an environment, as the policy store records it."""
+
+    name: str
+    observation_shapes: dict[str, tuple[int, ...]]
+    """Per view (``task``, ``interaction``, ``goal_inference``): the shape of one observation."""
+    action_count: int
+    goals: tuple[str, ...]
+    options: dict[str, Any] = field(default_factory=dict)
+    max_agents: int = 2
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-able form for the store and the API."""
+        return {
+            "name": self.name,
+            "observation_shapes": {k: list(v) for k, v in self.observation_shapes.items()},
+            "action_count": self.action_count,
+            "goals": list(self.goals),
+            "options": dict(self.options),
+            "max_agents": self.max_agents,
+        }
+
+
+class CoexistEnvMixin:
+    """Methods every coexist ParallelEnv provides; each environment implements them.
+
+    ``goals`` lists the environment's goals (named tasks) in a fixed order; goal indices everywhere
+    (GI model outputs, interaction policy stacks) follow it.
+    """
+
+    goals: tuple[str, ...]
+
+    def spec(self) -> EnvSpec:
+        """The environment's declared interface for these options."""
+        raise NotImplementedError
+
+    def task_observation(self, agent: str) -> np.ndarray:
+        """The task view of ``agent``: float32, shape ``spec().observation_shapes['task']``."""
+        raise NotImplementedError
+
+    def interaction_observation(self, focal: str, other: str) -> np.ndarray:
+        """The view pairing ``focal`` with ``other``: shape ``observation_shapes['interaction']``."""
+        raise NotImplementedError
+
+    def goal_inference_observation(self, agent: str) -> np.ndarray:
+        """``agent``'s task view over its last GI_HISTORY steps, oldest first (shape ``(GI_HISTORY, *task)``).
+
+        At the first steps of an episode the oldest entries repeat the first observation.
+        """
+        raise NotImplementedError
