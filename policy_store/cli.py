@@ -1,7 +1,394 @@
-"""`coexist store ...`."""
+"""`coexist store ...`: the policy store from the command line (a local store, by URL)."""
 
 from __future__ import annotations
 
+import getpass
+import json
+import os
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, is_dataclass
+from datetime import datetime
+from enum import Enum
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
 import typer
 
-app = typer.Typer(help="The policy store: migrate, list, register, alias, verify.", no_args_is_help=True)
+if TYPE_CHECKING:
+    from policy_store.store import PolicyStore
+
+app = typer.Typer(
+    help="The policy store: migrate, list, register, alias, deprecate, verify.",
+    no_args_is_help=True,
+)
+envs_app = typer.Typer(help="Environments: list (default) or register.")
+alias_app = typer.Typer(help="Aliases of a policy: set (or move), delete, resolve, list.",
+                        no_args_is_help=True)
+app.add_typer(envs_app, name="envs")
+app.add_typer(alias_app, name="alias")
+
+DatabaseOpt = Annotated[
+    str | None,
+    typer.Option("--database-url", envvar="COEXIST_DATABASE_URL",
+                 help="SQLAlchemy URL of the index (default: SQLite in the user data dir)."),
+]
+ArtifactOpt = Annotated[
+    str | None,
+    typer.Option("--artifact-root", envvar="COEXIST_ARTIFACT_ROOT",
+                 help="Directory of the content-addressed artifacts."),
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")]
+ActorOpt = Annotated[
+    str | None,
+    typer.Option("--by", envvar="COEXIST_USER", help="Who makes the change (default: $USER)."),
+]
+
+
+def _actor(by: str | None) -> str:
+    return by or os.environ.get("USER") or getpass.getuser()
+
+
+def _fail(message: str, code: int = 1) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+@contextmanager
+def _store(database_url: str | None, artifact_root: str | None, check: bool = True
+           ) -> Iterator[PolicyStore]:
+    """Open the store; every domain error becomes a one-line message and a non-zero exit."""
+    from policy_store.errors import StoreError
+    from policy_store.store import PolicyStore
+
+    store = None
+    try:
+        store = PolicyStore.open(database_url, artifact_root, check_schema=check)
+        yield store
+    except StoreError as exc:
+        _fail(str(exc))
+    finally:
+        if store is not None:
+            store.close()
+
+
+def _jsonable(value: Any) -> Any:
+    if is_dataclass(value) and not isinstance(value, type):
+        return _jsonable(asdict(value))
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, datetime):
+        return value.isoformat()
+    if isinstance(value, Enum):
+        return value.value
+    return value
+
+
+def _print_json(value: Any) -> None:
+    typer.echo(json.dumps(_jsonable(value), indent=2))
+
+
+def _read_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except OSError as exc:
+        _fail(f"cannot read {what} {path}: {exc.strerror}")
+    except json.JSONDecodeError as exc:
+        _fail(f"{what} {path} is not valid JSON: {exc}")
+
+
+@app.command()
+def upgrade(database_url: DatabaseOpt = None, artifact_root: ArtifactOpt = None) -> None:
+    """Create or migrate the store's schema to this version of coexist."""
+    with _store(database_url, artifact_root, check=False) as store:
+        before, after = store.upgrade()
+        typer.echo(f"{store.url}: schema {before or 'empty'} -> {after}")
+
+
+@envs_app.callback(invoke_without_command=True)
+def envs(
+    ctx: typer.Context,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List the registered environments."""
+    if ctx.invoked_subcommand is not None:
+        return
+    with _store(database_url, artifact_root) as store:
+        items = store.list_environments()
+        if as_json:
+            _print_json(items)
+            return
+        for e in items:
+            shapes = " ".join(f"{k}={list(v)}" for k, v in e.observation_shapes.items())
+            typer.echo(f"{e.name}: {e.action_count} actions, {len(e.goals)} goals, {shapes}")
+
+
+@envs_app.command("register")
+def envs_register(
+    name: Annotated[str | None, typer.Argument(help="A built-in environment (cooking, ...).")] = None,
+    from_json: Annotated[Path | None, typer.Option(
+        "--from-json", help="A JSON file: name, observation_shapes, action_count, goals, options."
+    )] = None,
+    all_builtin: Annotated[bool, typer.Option("--all", help="Register every built-in.")] = False,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    by: ActorOpt = None,
+) -> None:
+    """Register an environment: a built-in one by name, or any from a JSON declaration."""
+    decls: list[dict[str, Any]] = []
+    if from_json is not None:
+        decl = _read_json(from_json, "environment declaration")
+        if not isinstance(decl, dict) or "name" not in decl:
+            _fail("the environment declaration must be an object with a name")
+        decls.append(decl)
+    else:
+        from trainer import envs as builtin
+
+        wanted = list(builtin.names()) if all_builtin else [name] if name else []
+        if not wanted:
+            _fail("name a built-in environment, or pass --all or --from-json")
+        for env_name in wanted:
+            try:
+                decls.append(builtin.make(env_name).spec().as_dict())
+            except (ValueError, ImportError) as exc:
+                _fail(str(exc))
+    with _store(database_url, artifact_root) as store:
+        for d in decls:
+            env = store.register_environment(
+                d["name"], d.get("observation_shapes", {}), d.get("action_count", 0),
+                d.get("goals", []), d.get("options", {}), actor=_actor(by),
+            )
+            typer.echo(f"registered environment {env.name} ({len(env.goals)} goals)")
+
+
+@app.command("list")
+def list_versions(
+    env: Annotated[str | None, typer.Option(help="Only this environment.")] = None,
+    kind: Annotated[str | None, typer.Option(help="task | interaction | goal_inference | joint")
+                    ] = None,
+    goal: Annotated[str | None, typer.Option(help="Only this goal.")] = None,
+    registered_by: Annotated[str | None, typer.Option("--registered-by")] = None,
+    no_deprecated: Annotated[bool, typer.Option("--no-deprecated")] = False,
+    limit: Annotated[int, typer.Option(help="Versions per page.")] = 50,
+    page_token: Annotated[str | None, typer.Option("--page-token")] = None,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List versions, filtered and paginated (registration order)."""
+    with _store(database_url, artifact_root) as store:
+        page = store.list_versions(env=env, kind=kind, goal=goal, registered_by=registered_by,
+                                   include_deprecated=not no_deprecated, limit=limit,
+                                   page_token=page_token)
+        if as_json:
+            _print_json({"items": page.items, "next_token": page.next_token})
+            return
+        for v in page.items:
+            flags = [f"[{a}]" for a in v.aliases] + (["deprecated"] if v.deprecated else [])
+            typer.echo(f"{v.ref}  {v.digest[:12]}  {v.size_bytes:>9} B  {v.registered_by}  "
+                       f"{v.registered_at:%Y-%m-%d %H:%M}  {' '.join(flags)}".rstrip())
+        if page.next_token:
+            typer.echo(f"next page: --page-token {page.next_token}")
+
+
+@app.command()
+def show(
+    ref: Annotated[str, typer.Argument(help="env/kind/goal[@N|:alias] (latest when bare).")],
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Show one version: digest, size, spec, metadata, lineage, aliases."""
+    with _store(database_url, artifact_root) as store:
+        v = store.get_version(ref)
+        if as_json:
+            _print_json(v)
+            return
+        typer.echo(f"{v.ref}")
+        typer.echo(f"  sha256       {v.digest}")
+        typer.echo(f"  size         {v.size_bytes} bytes")
+        typer.echo(f"  registered   {v.registered_at.isoformat()} by {v.registered_by}")
+        typer.echo(f"  aliases      {', '.join(v.aliases) or '-'}")
+        typer.echo(f"  lineage      {', '.join(v.trained_against) or '-'}")
+        if v.deprecated:
+            typer.echo(f"  deprecated   {v.deprecated_at} {v.deprecation_reason or ''}".rstrip())
+        typer.echo(f"  spec         {json.dumps(v.spec)}")
+        typer.echo(f"  metadata     {json.dumps(_jsonable(v.metadata))[:2000]}")
+
+
+@app.command()
+def register(
+    env: Annotated[str, typer.Argument(help="Environment name.")],
+    kind: Annotated[str, typer.Argument(help="task | interaction | goal_inference | joint")],
+    goal: Annotated[str, typer.Argument(help="Goal ('' for goal_inference; a+b for joint).")] = "",
+    weights: Annotated[Path, typer.Option(help="safetensors weights file.")] = Path("weights"),
+    spec: Annotated[Path, typer.Option(help="JSON network spec (docs/artifact-format.md).")
+                    ] = Path("spec.json"),
+    metadata: Annotated[Path | None, typer.Option(help="JSON metadata file.")] = None,
+    trained_against: Annotated[list[str] | None, typer.Option(
+        "--trained-against", help="Lineage: env/kind/goal@N (repeatable).")] = None,
+    alias: Annotated[list[str] | None, typer.Option(
+        "--alias", help="Point this alias at the new version (repeatable).")] = None,
+    idempotent: Annotated[bool, typer.Option(
+        help="Return the existing version when the same weights and spec are registered.")
+    ] = False,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    by: ActorOpt = None,
+) -> None:
+    """Register a new immutable version from a weights file and a spec."""
+    try:
+        data = weights.read_bytes()
+    except OSError as exc:
+        _fail(f"cannot read weights {weights}: {exc.strerror}")
+    spec_obj = _read_json(spec, "spec")
+    meta = _read_json(metadata, "metadata") if metadata is not None else {}
+    if not isinstance(meta, dict):
+        _fail("metadata must be a JSON object")
+    with _store(database_url, artifact_root) as store:
+        v = store.register(env, kind, goal, data, spec_obj, actor=_actor(by), metadata=meta,
+                           trained_against=trained_against or (), aliases=alias or (),
+                           idempotent=idempotent)
+        typer.echo(f"registered {v.ref} sha256 {v.digest}")
+
+
+@alias_app.command("set")
+def alias_set(
+    policy: Annotated[str, typer.Argument(help="env/kind/goal")],
+    name: Annotated[str, typer.Argument(help="Alias, e.g. production.")],
+    version: Annotated[int, typer.Argument(help="Version number to point at.")],
+    expect: Annotated[int | None, typer.Option(
+        help="Compare-and-set: only if the alias points at this version now (0: absent).")
+    ] = None,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    by: ActorOpt = None,
+) -> None:
+    """Set or move an alias."""
+    with _store(database_url, artifact_root) as store:
+        a = store.set_alias(policy, name, version, actor=_actor(by), expected_version=expect)
+        typer.echo(f"{a.policy.name}:{a.name} -> {a.version}")
+
+
+@alias_app.command("delete")
+def alias_delete(
+    policy: Annotated[str, typer.Argument(help="env/kind/goal")],
+    name: Annotated[str, typer.Argument(help="Alias.")],
+    expect: Annotated[int | None, typer.Option(help="Compare-and-set on the current version.")
+                      ] = None,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    by: ActorOpt = None,
+) -> None:
+    """Delete an alias."""
+    with _store(database_url, artifact_root) as store:
+        store.delete_alias(policy, name, actor=_actor(by), expected_version=expect)
+        typer.echo(f"deleted {policy}:{name}")
+
+
+@alias_app.command("resolve")
+def alias_resolve(
+    policy: Annotated[str, typer.Argument(help="env/kind/goal")],
+    name: Annotated[str, typer.Argument(help="Alias.")],
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+) -> None:
+    """Print the version an alias resolves to."""
+    with _store(database_url, artifact_root) as store:
+        typer.echo(store.resolve(policy, name).ref)
+
+
+@alias_app.command("list")
+def alias_list(
+    policy: Annotated[str | None, typer.Argument(help="env/kind/goal (default: all).")] = None,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List aliases."""
+    with _store(database_url, artifact_root) as store:
+        items = store.list_aliases(policy)
+        if as_json:
+            _print_json(items)
+            return
+        for a in items:
+            typer.echo(f"{a.policy.name}:{a.name} -> {a.version}  "
+                       f"({a.updated_by}, {a.updated_at:%Y-%m-%d %H:%M:%S})")
+
+
+@app.command()
+def deprecate(
+    ref: Annotated[str, typer.Argument(help="env/kind/goal@N")],
+    reason: Annotated[str, typer.Option(help="Why, for the audit trail.")] = "",
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    by: ActorOpt = None,
+) -> None:
+    """Deprecate a version: loadable by exact pin only, never through an alias."""
+    with _store(database_url, artifact_root) as store:
+        v = store.deprecate(ref, actor=_actor(by), reason=reason)
+        typer.echo(f"deprecated {v.ref}")
+        if v.aliases:
+            typer.echo(f"warning: aliases {', '.join(v.aliases)} now point at a deprecated "
+                       "version and will not resolve until moved", err=True)
+
+
+@app.command()
+def verify(
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Re-hash every artifact and re-check it against its spec; exit 1 on any mismatch."""
+    with _store(database_url, artifact_root) as store:
+        report = store.verify()
+    if as_json:
+        _print_json({"checked": report.checked, "ok": report.ok,
+                     "problems": [{"version": r, "problem": p} for r, p in report.problems],
+                     "orphans": list(report.orphans)})
+    else:
+        for ref, problem in report.problems:
+            typer.echo(f"FAIL {ref}: {problem}")
+        typer.echo(f"checked {report.checked} versions: {len(report.problems)} problem(s), "
+                   f"{len(report.orphans)} unreferenced blob(s)")
+    if not report.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def audit(
+    subject: Annotated[str | None, typer.Option(help="Subject prefix, e.g. cooking/task.")] = None,
+    action: Annotated[str | None, typer.Option(help="e.g. alias.set")] = None,
+    actor: Annotated[str | None, typer.Option(help="Who.")] = None,
+    limit: Annotated[int, typer.Option()] = 100,
+    page_token: Annotated[str | None, typer.Option("--page-token")] = None,
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """The audit trail: who changed what, when, from which version to which."""
+    with _store(database_url, artifact_root) as store:
+        page = store.audit(subject_prefix=subject, action=action, actor=actor, limit=limit,
+                           page_token=page_token)
+    if as_json:
+        _print_json({"items": page.items, "next_token": page.next_token})
+        return
+    for e in page.items:
+        move = ""
+        if e.from_version is not None or e.to_version is not None:
+            move = f" {e.from_version if e.from_version is not None else '-'}->" \
+                   f"{e.to_version if e.to_version is not None else '-'}"
+        typer.echo(f"{e.at:%Y-%m-%d %H:%M:%S} {e.actor:<12} {e.action:<20} {e.subject}{move}")
+    if page.next_token:
+        typer.echo(f"next page: --page-token {page.next_token}")
+
+
+def main(argv: list[str] | None = None) -> Callable[[], None] | None:  # pragma: no cover
+    """Run only the store's commands (``python -m policy_store.cli``)."""
+    app(argv if argv is not None else sys.argv[1:])
+    return None

@@ -1,0 +1,346 @@
+"""Network specs: the JSON that says which architecture a set of weights belongs to.
+
+The architecture always comes from this code, never from the artifact: a spec names one of the
+paper's building blocks (an MLP, or one 3×3 convolution followed by an MLP for grid observations)
+and its sizes; :func:`expected_tensors` says exactly which tensors a safetensors file must hold
+for it, and :func:`build_module` builds the torch module those tensors load into.
+The format is documented for operators in ``docs/artifact-format.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from collections.abc import Sequence
+from typing import Any
+
+from policy_store.errors import InvalidInputError
+
+SPEC_FORMAT = "coexist.network/1"
+ARCHITECTURES = ("mlp", "conv_mlp")
+ACTIVATIONS = ("tanh", "relu")
+# Which sub-networks each policy kind must have, and what its output must be sized by.
+HEAD_OUTPUTS = {"policy": "action_count", "value": "one", "goal": "goal_count"}
+MAX_TENSOR_ELEMENTS = 50_000_000
+
+
+@dataclass(frozen=True)
+class SubnetSpec:
+    """One sub-network (a trunk and its output layer) reading the whole observation."""
+
+    architecture: str
+    hidden: tuple[int, ...]
+    output: int
+    conv_channels: int = 0
+    conv_kernel: int = 3
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """A parsed, validated network spec."""
+
+    input_shape: tuple[int, ...]
+    activation: str
+    networks: dict[str, SubnetSpec]
+
+    @property
+    def input_size(self) -> int:
+        """Number of floats in one flat observation."""
+        return math.prod(self.input_shape)
+
+    def to_json(self) -> dict[str, Any]:
+        """The canonical JSON form (what the store records)."""
+        nets: dict[str, Any] = {}
+        for name, net in self.networks.items():
+            entry: dict[str, Any] = {
+                "architecture": net.architecture,
+                "hidden": list(net.hidden),
+                "output": net.output,
+            }
+            if net.architecture == "conv_mlp":
+                entry["conv_channels"] = net.conv_channels
+                entry["conv_kernel"] = net.conv_kernel
+            nets[name] = entry
+        return {
+            "format": SPEC_FORMAT,
+            "input_shape": list(self.input_shape),
+            "activation": self.activation,
+            "networks": nets,
+        }
+
+
+def _positive_int(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise InvalidInputError(f"spec: {where} must be a positive integer, got {value!r}", where)
+    return value
+
+
+def _check_keys(obj: dict[str, Any], allowed: set[str], required: set[str], where: str) -> None:
+    unknown = set(obj) - allowed
+    if unknown:
+        raise InvalidInputError(f"spec: unknown key(s) {sorted(unknown)} in {where}", where)
+    missing = required - set(obj)
+    if missing:
+        raise InvalidInputError(f"spec: missing key(s) {sorted(missing)} in {where}", where)
+
+
+def parse_spec(raw: Any) -> NetworkSpec:
+    """Validate a spec (a dict, as read from JSON); an InvalidInputError names what is wrong."""
+    if not isinstance(raw, dict):
+        raise InvalidInputError("spec: must be a JSON object", "spec")
+    _check_keys(raw, {"format", "input_shape", "activation", "networks"},
+                {"format", "input_shape", "networks"}, "spec")
+    if raw["format"] != SPEC_FORMAT:
+        raise InvalidInputError(
+            f"spec: format must be {SPEC_FORMAT!r}, got {raw['format']!r}", "spec.format"
+        )
+    shape = raw["input_shape"]
+    if not isinstance(shape, list) or not shape:
+        raise InvalidInputError("spec: input_shape must be a non-empty list", "spec.input_shape")
+    input_shape = tuple(_positive_int(d, "spec.input_shape") for d in shape)
+    activation = raw.get("activation", "tanh")
+    if activation not in ACTIVATIONS:
+        raise InvalidInputError(
+            f"spec: activation must be one of {ACTIVATIONS}, got {activation!r}", "spec.activation"
+        )
+    nets = raw["networks"]
+    if not isinstance(nets, dict) or not nets:
+        raise InvalidInputError("spec: networks must be a non-empty object", "spec.networks")
+    networks = {}
+    for name, net in nets.items():
+        if name not in HEAD_OUTPUTS:
+            raise InvalidInputError(
+                f"spec: unknown network {name!r}; known: {', '.join(HEAD_OUTPUTS)}",
+                "spec.networks",
+            )
+        networks[name] = _parse_subnet(net, input_shape, f"spec.networks.{name}")
+    spec = NetworkSpec(input_shape, activation, networks)
+    for name, shape_ in expected_tensors(spec).items():
+        if math.prod(shape_) > MAX_TENSOR_ELEMENTS:
+            raise InvalidInputError(f"spec: tensor {name} would be too large {shape_}", "spec")
+    return spec
+
+
+def _parse_subnet(net: Any, input_shape: tuple[int, ...], where: str) -> SubnetSpec:
+    if not isinstance(net, dict):
+        raise InvalidInputError(f"{where}: must be an object", where)
+    _check_keys(net, {"architecture", "hidden", "output", "conv_channels", "conv_kernel"},
+                {"architecture", "hidden", "output"}, where)
+    arch = net["architecture"]
+    if arch not in ARCHITECTURES:
+        raise InvalidInputError(f"{where}: architecture must be one of {ARCHITECTURES}", where)
+    hidden = net["hidden"]
+    if not isinstance(hidden, list):
+        raise InvalidInputError(f"{where}: hidden must be a list of layer sizes", where)
+    sizes = tuple(_positive_int(h, f"{where}.hidden") for h in hidden)
+    output = _positive_int(net["output"], f"{where}.output")
+    if arch == "mlp":
+        if "conv_channels" in net or "conv_kernel" in net:
+            raise InvalidInputError(f"{where}: conv_* keys only belong to conv_mlp", where)
+        return SubnetSpec(arch, sizes, output)
+    if len(input_shape) != 3:
+        raise InvalidInputError(
+            f"{where}: conv_mlp needs a (channels, height, width) input_shape, got {input_shape}",
+            where,
+        )
+    kernel = _positive_int(net.get("conv_kernel", 3), f"{where}.conv_kernel")
+    if kernel % 2 == 0:
+        raise InvalidInputError(f"{where}: conv_kernel must be odd ('same' padding)", where)
+    channels = _positive_int(net.get("conv_channels", 16), f"{where}.conv_channels")
+    return SubnetSpec(arch, sizes, output, channels, kernel)
+
+
+def expected_tensors(spec: NetworkSpec) -> dict[str, tuple[int, ...]]:
+    """Every tensor name the weights must hold, with its shape (PyTorch layout: out × in)."""
+    tensors: dict[str, tuple[int, ...]] = {}
+    for name, net in spec.networks.items():
+        width = spec.input_size
+        if net.architecture == "conv_mlp":
+            c, h, w = spec.input_shape
+            k = net.conv_kernel
+            tensors[f"{name}.conv.weight"] = (net.conv_channels, c, k, k)
+            tensors[f"{name}.conv.bias"] = (net.conv_channels,)
+            width = net.conv_channels * h * w
+        for i, size in enumerate(net.hidden):
+            tensors[f"{name}.hidden.{i}.weight"] = (size, width)
+            tensors[f"{name}.hidden.{i}.bias"] = (size,)
+            width = size
+        tensors[f"{name}.output.weight"] = (net.output, width)
+        tensors[f"{name}.output.bias"] = (net.output,)
+    return tensors
+
+
+def parameter_count(spec: NetworkSpec) -> int:
+    """Number of parameters a spec's weights hold."""
+    return sum(math.prod(s) for s in expected_tensors(spec).values())
+
+
+def required_networks(kind: str) -> dict[str, str]:
+    """The sub-networks a policy kind must have, each mapped to what sizes its output."""
+    return {
+        "task": {"policy": "action_count", "value": "one"},
+        "interaction": {"policy": "action_count"},
+        "joint": {"policy": "action_count"},
+        "goal_inference": {"goal": "goal_count"},
+    }[kind]
+
+
+def view_for(kind: str) -> str:
+    """Which observation view of the environment a policy kind reads."""
+    return {
+        "task": "task",
+        "joint": "task",
+        "interaction": "interaction",
+        "goal_inference": "goal_inference",
+    }[kind]
+
+
+def check_against_environment(
+    spec: NetworkSpec,
+    kind: str,
+    observation_shapes: dict[str, tuple[int, ...]],
+    action_count: int,
+    goal_count: int,
+) -> None:
+    """Refuse a spec whose input or outputs disagree with the environment's declared sizes."""
+    view = view_for(kind)
+    declared = observation_shapes.get(view)
+    if declared is None:
+        raise InvalidInputError(f"the environment declares no {view!r} observation view", "spec")
+    if tuple(declared) != spec.input_shape and math.prod(declared) != spec.input_size:
+        raise InvalidInputError(
+            f"spec: input_shape {list(spec.input_shape)} does not match the environment's "
+            f"{view} view {list(declared)}",
+            "spec.input_shape",
+        )
+    if any(n.architecture == "conv_mlp" for n in spec.networks.values()) and tuple(
+        declared
+    ) != spec.input_shape:
+        raise InvalidInputError(
+            f"spec: conv_mlp input_shape {list(spec.input_shape)} must equal the {view} view "
+            f"{list(declared)} exactly",
+            "spec.input_shape",
+        )
+    sizes = {"action_count": action_count, "one": 1, "goal_count": goal_count}
+    needed = required_networks(kind)
+    missing = set(needed) - set(spec.networks)
+    if missing:
+        raise InvalidInputError(
+            f"spec: a {kind} policy needs network(s) {sorted(missing)}", "spec.networks"
+        )
+    allowed = {"goal"} if kind == "goal_inference" else {"policy", "value"}
+    extra = set(spec.networks) - allowed
+    if extra:
+        raise InvalidInputError(
+            f"spec: a {kind} policy has no network(s) {sorted(extra)}; allowed: {sorted(allowed)}",
+            "spec.networks",
+        )
+    for name, net in spec.networks.items():
+        want = sizes[HEAD_OUTPUTS[name]]
+        if net.output != want:
+            raise InvalidInputError(
+                f"spec: network {name!r} outputs {net.output}, the environment needs {want} "
+                f"({HEAD_OUTPUTS[name].replace('_', ' ')})",
+                f"spec.networks.{name}.output",
+            )
+
+
+def build_module(spec: NetworkSpec) -> Any:
+    """The torch module for ``spec``; its ``state_dict`` keys are exactly ``expected_tensors``."""
+    import torch
+    from torch import nn
+
+    act: type[nn.Module] = nn.Tanh if spec.activation == "tanh" else nn.ReLU
+
+    class Subnet(nn.Module):
+        def __init__(self, net: SubnetSpec) -> None:
+            super().__init__()
+            width = spec.input_size
+            self.conv: nn.Module | None = None
+            if net.architecture == "conv_mlp":
+                c, h, w = spec.input_shape
+                self.conv = nn.Conv2d(c, net.conv_channels, net.conv_kernel,
+                                      padding=net.conv_kernel // 2)
+                width = net.conv_channels * h * w
+            layers = []
+            for size in net.hidden:
+                layers.append(nn.Linear(width, size))
+                width = size
+            self.hidden = nn.ModuleList(layers)
+            self.output = nn.Linear(width, net.output)
+            self.act = act()
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            batch = x.shape[0]
+            if self.conv is not None:
+                x = self.act(self.conv(x.reshape(batch, *spec.input_shape)))
+            x = x.reshape(batch, -1)
+            for layer in self.hidden:
+                x = self.act(layer(x))
+            return self.output(x)
+
+    class SpecNetwork(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.nets = nn.ModuleDict({n: Subnet(s) for n, s in spec.networks.items()})
+
+        def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+            return {name: net(x) for name, net in self.nets.items()}
+
+        def state_dict_for_artifact(self) -> dict[str, torch.Tensor]:
+            """Tensors named as the artifact format names them (no 'nets.' prefix)."""
+            return {k.removeprefix("nets."): v.detach().contiguous()
+                    for k, v in self.state_dict().items()}
+
+        def load_artifact_tensors(self, tensors: dict[str, Any]) -> None:
+            """Load tensors named as in the artifact (numpy arrays or torch tensors)."""
+            state = {f"nets.{k}": torch.as_tensor(v) for k, v in tensors.items()}
+            self.load_state_dict(state, strict=True)
+
+    return SpecNetwork()
+
+
+def paper_spec(
+    kind: str,
+    input_shape: Sequence[int],
+    *,
+    action_count: int,
+    goal_count: int = 0,
+    conv: bool | None = None,
+    hidden: Sequence[int] = (64, 64),
+    conv_channels: int = 16,
+) -> dict[str, Any]:
+    """The paper's network for a policy kind (§3.5): two 64-unit layers, plus one 3×3
+    convolution with 16 channels on grid observations (``conv`` defaults to: the input is a grid).
+
+    Goal-inference models are fully connected over the stacked observations (§3.3).
+    """
+    shape = [int(d) for d in input_shape]
+    if kind == "goal_inference":
+        nets = {"goal": {"architecture": "mlp", "hidden": list(hidden), "output": goal_count}}
+    else:
+        use_conv = len(shape) == 3 if conv is None else conv
+        trunk: dict[str, Any] = {"architecture": "conv_mlp" if use_conv else "mlp",
+                                 "hidden": list(hidden)}
+        if use_conv:
+            trunk |= {"conv_channels": conv_channels, "conv_kernel": 3}
+        nets = {"policy": trunk | {"output": action_count}, "value": trunk | {"output": 1}}
+    return {"format": SPEC_FORMAT, "input_shape": shape, "activation": "tanh", "networks": nets}
+
+
+def init_tensors(spec: NetworkSpec, seed: int = 0) -> dict[str, Any]:
+    """Random weights for ``spec`` (scaled normal, zero biases), as float32 numpy arrays.
+
+    Used for tests, benchmarks and as a starting point; training initialises its own way.
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, shape in expected_tensors(spec).items():
+        if name.endswith(".bias"):
+            out[name] = np.zeros(shape, dtype=np.float32)
+        else:
+            fan_in = math.prod(shape[1:])
+            out[name] = (rng.standard_normal(shape) / math.sqrt(fan_in)).astype(np.float32)
+    return out
