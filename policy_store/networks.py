@@ -10,8 +10,8 @@ The format is documented for operators in ``docs/artifact-format.md``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from policy_store.errors import InvalidInputError

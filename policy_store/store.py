@@ -79,11 +79,13 @@ def _now() -> datetime:
     return datetime.now(UTC)
 
 
-def _utc(value: datetime | None) -> datetime | None:
+def _utc(value: datetime) -> datetime:
     # SQLite hands timestamps back naive; they were written in UTC.
-    if value is None or value.tzinfo is not None:
-        return value
-    return value.replace(tzinfo=UTC)
+    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
+
+
+def _utc_or_none(value: datetime | None) -> datetime | None:
+    return None if value is None else _utc(value)
 
 
 def _domain_errors(fn: Callable[P, R]) -> Callable[P, R]:
@@ -97,7 +99,7 @@ def _domain_errors(fn: Callable[P, R]) -> Callable[P, R]:
             raise
         except OperationalError as exc:
             text = str(exc.orig)
-            if "no such table" in text or "does not exist" in text and "relation" in text:
+            if "no such table" in text or ("does not exist" in text and "relation" in text):
                 raise StoreNotMigratedError(
                     "the store's tables are missing: run `coexist store upgrade`"
                 ) from None
@@ -563,7 +565,7 @@ class PolicyStore:
             out = []
             for arow, prow, number in s.execute(q.order_by(AliasRow.id)):
                 out.append(Alias(_policy_id(prow), arow.name, number, _utc(arow.updated_at),
-                                 arow.updated_by))  # type: ignore[arg-type]
+                                 arow.updated_by))
             return out
 
     # -- audit -------------------------------------------------------------------------------
@@ -593,7 +595,7 @@ class PolicyStore:
             more = len(rows) > limit
             rows = rows[:limit]
             items = tuple(
-                AuditEvent(r.id, _utc(r.at), r.actor, r.action, r.subject,  # type: ignore[arg-type]
+                AuditEvent(r.id, _utc(r.at), r.actor, r.action, r.subject,
                            r.from_version, r.to_version, dict(r.details))
                 for r in rows
             )
@@ -730,7 +732,7 @@ def _env_row(s: Session, name: str) -> EnvironmentRow:
     return row
 
 
-def _policy_query(env_id: int, kind: PolicyKind, goal: str) -> Select[tuple[PolicyRow]]:
+def _policy_query(env_id: int, kind: PolicyKind, goal: str) -> Select[PolicyRow]:
     return select(PolicyRow).where(
         PolicyRow.environment_id == env_id, PolicyRow.kind == kind.value, PolicyRow.goal == goal
     )
@@ -798,7 +800,7 @@ def _environment(row: EnvironmentRow) -> Environment:
         action_count=row.action_count,
         goals=tuple(row.goals),
         options=dict(row.options),
-        created_at=_utc(row.created_at),  # type: ignore[arg-type]
+        created_at=_utc(row.created_at),
     )
 
 
@@ -839,10 +841,10 @@ def _versions(s: Session, rows: list[VersionRow]) -> list[PolicyVersion]:
             spec=dict(r.spec),
             metadata=dict(r.metadata_),
             registered_by=r.registered_by,
-            registered_at=_utc(r.registered_at),  # type: ignore[arg-type]
+            registered_at=_utc(r.registered_at),
             trained_against=tuple(parents.get(r.id, ())),
             deprecated=r.deprecated_at is not None,
-            deprecated_at=_utc(r.deprecated_at),
+            deprecated_at=_utc_or_none(r.deprecated_at),
             deprecation_reason=r.deprecation_reason,
             aliases=tuple(aliases.get(r.id, ())),
         )
