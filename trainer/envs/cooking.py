@@ -92,6 +92,14 @@ N_INGREDIENTS = len(INGREDIENTS)
 _LEFT_SIDE = frozenset({"lettuce", "onion", "apple", "cucumber", "bread"})
 _RIGHT_SIDE = frozenset({"tomato", "banana", "watermelon", "pepper", "carrot", "bread"})
 """Where each ingredient spawns: left side x 0–3, right side x 3–8 (bread on both)."""
+_SPAWN_CELLS = tuple(
+    frozenset(
+        c for c in _SPAWN
+        if (name in _LEFT_SIDE and c // HEIGHT <= 3) or (name in _RIGHT_SIDE and c // HEIGHT >= 3)
+    )
+    for name in INGREDIENTS
+)
+"""Per ingredient, the counters of its side(s) of the kitchen."""
 
 RECIPES: dict[str, tuple[str, str]] = {
     "tomato_lettuce": ("tomato", "lettuce"),
@@ -526,8 +534,9 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         given = positions or [None] * self.n_agents
         taken = {c for c in given if c is not None}
         for i in range(self.n_agents):
-            if given[i] is not None:
-                self._pos[i] = given[i]  # type: ignore[assignment]
+            chosen = given[i]
+            if chosen is not None:
+                self._pos[i] = chosen
                 continue
             free = [c for c in (LEFT_FLOOR if i == 0 else RIGHT_FLOOR) if c not in taken]
             cell = free[int(rng.integers(len(free)))]
@@ -544,12 +553,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
                 helped = needs.pop(int(rng.integers(2)))
                 wanted.append((LEFT_ONLY, helped))
             for t in needs:
-                side = set()
-                if INGREDIENTS[t] in _LEFT_SIDE:
-                    side |= {c for c in _SPAWN if c // HEIGHT <= 3}
-                if INGREDIENTS[t] in _RIGHT_SIDE:
-                    side |= {c for c in _SPAWN if c // HEIGHT >= 3}
-                wanted.append((reach & side, t))
+                wanted.append((reach & _SPAWN_CELLS[t], t))
         # The most constrained first, so that every request finds a free counter.
         order = sorted(range(len(wanted)), key=lambda k: len(wanted[k][0]))
         taken: set[int] = set()
