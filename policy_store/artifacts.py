@@ -151,7 +151,8 @@ def read_tensors(data: bytes) -> dict[str, np.ndarray]:
     """The tensors of an already inspected safetensors file, as float32 numpy arrays."""
     from safetensors.numpy import load
 
-    return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in load(data).items()}
+    # Owned, writable copies: nothing keeps the file's bytes alive, and torch can take them as is.
+    return {k: np.array(v, dtype=np.float32, order="C", copy=True) for k, v in load(data).items()}
 
 
 def check_finite(arrays: dict[str, np.ndarray]) -> None:

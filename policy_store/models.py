@@ -62,7 +62,7 @@ class PolicyRow(Base):
     goal: Mapped[str] = mapped_column(String(255), default="")
     created_at: Mapped[datetime] = mapped_column(Stamp)
 
-    environment: Mapped[EnvironmentRow] = relationship(lazy="joined", innerjoin=True)
+    environment: Mapped[EnvironmentRow] = relationship(lazy="raise")
 
 
 class VersionRow(Base):
@@ -85,7 +85,7 @@ class VersionRow(Base):
     deprecated_by: Mapped[str | None] = mapped_column(String(255), nullable=True)
     deprecation_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
 
-    policy: Mapped[PolicyRow] = relationship(lazy="joined", innerjoin=True)
+    policy: Mapped[PolicyRow] = relationship(lazy="raise")
 
 
 class LineageRow(Base):

@@ -293,11 +293,25 @@ def build_module(spec: NetworkSpec) -> Any:
                     for k, v in self.state_dict().items()}
 
         def load_artifact_tensors(self, tensors: dict[str, Any]) -> None:
-            """Load tensors named as in the artifact (numpy arrays or torch tensors)."""
+            """Take tensors named as in the artifact (numpy arrays or torch tensors) as parameters.
+
+            The tensors are assigned, not copied: no parallel copy kernels (slow on a busy
+            machine) and no second buffer.
+            """
             state = {f"nets.{k}": torch.as_tensor(v) for k, v in tensors.items()}
-            self.load_state_dict(state, strict=True)
+            self.load_state_dict(state, strict=True, assign=True)
 
     return SpecNetwork()
+
+
+def build_loaded_module(spec: NetworkSpec, tensors: dict[str, Any]) -> Any:
+    """The module for ``spec`` holding ``tensors``, built without a throw-away random init."""
+    import torch
+
+    with torch.device("meta"):
+        module = build_module(spec)
+    module.load_artifact_tensors(tensors)
+    return module.eval()
 
 
 def paper_spec(

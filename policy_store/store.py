@@ -122,11 +122,9 @@ class LoadedPolicy:
 
     def build_module(self) -> Any:
         """A torch module with these weights loaded (eval mode)."""
-        from policy_store.networks import build_module
+        from policy_store.networks import build_loaded_module
 
-        module = build_module(self.spec)
-        module.load_artifact_tensors(self.tensors)
-        return module.eval()
+        return build_loaded_module(self.spec, self.tensors)
 
 
 @dataclass(frozen=True)
@@ -414,8 +412,8 @@ class PolicyStore:
         if not 1 <= limit <= MAX_PAGE:
             raise InvalidInputError(f"limit must be between 1 and {MAX_PAGE}", "limit")
         after = _decode_token(page_token)
-        q: Select[Any] = (
-            select(VersionRow)
+        q = (
+            select(VersionRow, EnvironmentRow.name, PolicyRow.kind, PolicyRow.goal)
             .join(PolicyRow, VersionRow.policy_id == PolicyRow.id)
             .join(EnvironmentRow, PolicyRow.environment_id == EnvironmentRow.id)
             .where(VersionRow.id > after)
@@ -432,10 +430,12 @@ class PolicyStore:
             q = q.where(VersionRow.deprecated_at.is_(None))
         q = q.order_by(VersionRow.id).limit(limit + 1)
         with db.transaction(self._engine, write=False) as s:
-            rows = list(s.scalars(q))
-            more = len(rows) > limit
-            rows = rows[:limit]
-            items = _versions(s, rows)
+            found = list(s.execute(q))
+            more = len(found) > limit
+            found = found[:limit]
+            rows = [r for r, *_ in found]
+            names = {r.policy_id: PolicyId(e, PolicyKind(k), g) for r, e, k, g in found}
+            items = _versions(s, rows, names)
             token = _encode_token(rows[-1].id) if more else None
             return Page(tuple(items), token)
 
@@ -449,7 +449,9 @@ class PolicyStore:
             q = q.where(PolicyRow.kind == PolicyKind.parse(kind).value)
         q = q.order_by(EnvironmentRow.name, PolicyRow.kind, PolicyRow.goal)
         with db.transaction(self._engine, write=False) as s:
-            return [_policy_id(r) for r in s.scalars(q)]
+            rows = list(s.scalars(q))
+            names = _policy_ids(s, [r.id for r in rows])
+            return [names[r.id] for r in rows]
 
     @_domain_errors
     def deprecate(self, ref: str | VersionRef, *, actor: str, reason: str = "") -> PolicyVersion:
@@ -562,11 +564,10 @@ class PolicyStore:
         with db.transaction(self._engine, write=False) as s:
             if policy is not None:
                 q = q.where(PolicyRow.id == _policy_row(s, _as_policy_id(policy)).id)
-            out = []
-            for arow, prow, number in s.execute(q.order_by(AliasRow.id)):
-                out.append(Alias(_policy_id(prow), arow.name, number, _utc(arow.updated_at),
-                                 arow.updated_by))
-            return out
+            found = list(s.execute(q.order_by(AliasRow.id)))
+            names = _policy_ids(s, [prow.id for _, prow, _ in found])
+            return [Alias(names[prow.id], arow.name, number, _utc(arow.updated_at), arow.updated_by)
+                    for arow, prow, number in found]
 
     # -- audit -------------------------------------------------------------------------------
 
@@ -804,28 +805,43 @@ def _environment(row: EnvironmentRow) -> Environment:
     )
 
 
-def _policy_id(row: PolicyRow) -> PolicyId:
-    return PolicyId(row.environment.name, PolicyKind(row.kind), row.goal)
+def _policy_ids(s: Session, ids: Iterable[int]) -> dict[int, PolicyId]:
+    """PolicyIds for policy row ids, in one query that reads no JSON columns."""
+    wanted = set(ids)
+    if not wanted:
+        return {}
+    rows = s.execute(
+        select(PolicyRow.id, EnvironmentRow.name, PolicyRow.kind, PolicyRow.goal)
+        .join(EnvironmentRow, PolicyRow.environment_id == EnvironmentRow.id)
+        .where(PolicyRow.id.in_(wanted))
+    )
+    return {pid: PolicyId(env, PolicyKind(kind), goal) for pid, env, kind, goal in rows}
 
 
 def _version(s: Session, row: VersionRow) -> PolicyVersion:
     return _versions(s, [row])[0]
 
 
-def _versions(s: Session, rows: list[VersionRow]) -> list[PolicyVersion]:
-    """Entities for rows, with their lineage and aliases fetched in two queries for the page."""
+def _versions(
+    s: Session, rows: list[VersionRow], names: dict[int, PolicyId] | None = None
+) -> list[PolicyVersion]:
+    """Entities for rows; names (unless given), lineage and aliases in one query each per page."""
     if not rows:
         return []
     ids = [r.id for r in rows]
+    if names is None:
+        names = _policy_ids(s, [r.policy_id for r in rows])
     parents: dict[int, list[str]] = {}
-    parent_rows = s.execute(
-        select(LineageRow.version_id, VersionRow)
+    for child_id, env, kind, goal, number in s.execute(
+        select(LineageRow.version_id, EnvironmentRow.name, PolicyRow.kind, PolicyRow.goal,
+               VersionRow.number)
         .join(VersionRow, LineageRow.parent_version_id == VersionRow.id)
+        .join(PolicyRow, VersionRow.policy_id == PolicyRow.id)
+        .join(EnvironmentRow, PolicyRow.environment_id == EnvironmentRow.id)
         .where(LineageRow.version_id.in_(ids))
         .order_by(LineageRow.id)
-    )
-    for child_id, parent in parent_rows:
-        parents.setdefault(child_id, []).append(f"{_policy_id(parent.policy).name}@{parent.number}")
+    ):
+        parents.setdefault(child_id, []).append(f"{PolicyId(env, PolicyKind(kind), goal).name}@{number}")
     aliases: dict[int, list[str]] = {}
     for version_id, name in s.execute(
         select(AliasRow.version_id, AliasRow.name).where(AliasRow.version_id.in_(ids))
@@ -834,7 +850,7 @@ def _versions(s: Session, rows: list[VersionRow]) -> list[PolicyVersion]:
         aliases.setdefault(version_id, []).append(name)
     return [
         PolicyVersion(
-            policy=_policy_id(r.policy),
+            policy=names[r.policy_id],
             number=r.number,
             digest=r.digest,
             size_bytes=r.size_bytes,
