@@ -380,9 +380,8 @@ def audit(
         return
     for e in page.items:
         move = ""
-        if e.from_version is not None or e.to_version is not None:
-            move = f" {e.from_version if e.from_version is not None else '-'}->" \
-                   f"{e.to_version if e.to_version is not None else '-'}"
+        if e.action.startswith("alias."):
+            move = f"  {e.from_version or 'none'} -> {e.to_version or 'none'}"
         typer.echo(f"{e.at:%Y-%m-%d %H:%M:%S} {e.actor:<12} {e.action:<20} {e.subject}{move}")
     if page.next_token:
         typer.echo(f"next page: --page-token {page.next_token}")

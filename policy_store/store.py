@@ -374,7 +374,7 @@ class PolicyStore:
             for parent in parent_rows:
                 s.add(LineageRow(version_id=row.id, parent_version_id=parent.id,
                                  relation="trained_against"))
-            _audit(s, actor, "version.register", pid.name, to_version=number,
+            _audit(s, actor, "version.register", f"{pid.name}@{number}", to_version=number,
                    details={"digest": digest, "size_bytes": size,
                             "trained_against": [str(p) for p in parents]})
             for name in alias_names:
@@ -467,7 +467,7 @@ class PolicyStore:
                 row.deprecation_reason = reason or None
                 pointing = [a.name for a in s.scalars(
                     select(AliasRow).where(AliasRow.version_id == row.id))]
-                _audit(s, actor, "version.deprecate", vref.policy.name, from_version=row.number,
+                _audit(s, actor, "version.deprecate", str(vref), to_version=row.number,
                        details={"reason": reason, "aliases_now_unresolvable": pointing})
                 s.flush()
             return _version(s, row)

@@ -75,7 +75,7 @@ def test_operator_workflow(cli, tmp_path: Path) -> None:  # type: ignore[no-unty
     trail = cli("audit", "--subject", "toy/task/red:production").splitlines()
     assert [line.split()[3] for line in trail] == [
         "alias.set", "alias.set", "alias.set_rejected", "alias.set"]
-    assert trail[1].endswith("1->2")
+    assert trail[1].endswith("1 -> 2") and trail[0].endswith("none -> 1")
 
 
 def test_cli_errors_are_one_line_and_non_zero(cli, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

@@ -204,3 +204,21 @@ def test_unknown_things_are_not_found(store: PolicyStore) -> None:
         store.get_version("toy/task/red@1")
     with pytest.raises(InvalidInputError, match="policy kind"):
         store.get_version("toy/tusk/red@1")
+
+
+def test_a_policy_packaged_as_the_docs_say_registers_and_loads_back(
+    store: PolicyStore, tmp_path
+) -> None:  # type: ignore[no-untyped-def]
+    import torch
+    from safetensors.torch import save_file
+
+    from policy_store.networks import build_module, parse_spec
+
+    spec = toy_spec()
+    net = build_module(parse_spec(spec))
+    save_file(net.state_dict_for_artifact(), str(tmp_path / "weights.safetensors"))
+    v = store.register("toy", "task", "blue", (tmp_path / "weights.safetensors").read_bytes(),
+                       spec, actor="elsewhere")
+    loaded = store.load(v.ref).build_module()
+    x = torch.randn(3, 2, 3, 3)
+    torch.testing.assert_close(loaded(x)["policy"], net(x)["policy"])

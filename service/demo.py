@@ -1,0 +1,121 @@
+"""`make demo`: what coexist can do so far, on an embedded SQLite store, in under a minute.
+
+It drives the real `coexist` commands in process and prints each one as an operator would type
+it: migrate a fresh store, register the built-in environments, register policies (random
+weights stand in until the trainer lands), promote one with a compare-and-set, deprecate one,
+catch a tampered artifact with `verify`, and read the audit trail.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import shutil
+import sys
+from pathlib import Path
+
+import click
+
+from policy_store.artifacts import encode_safetensors
+from policy_store.networks import init_tensors, paper_spec, parse_spec
+
+ROOT = Path(os.environ.get("COEXIST_DEMO_DIR", "runs/demo")).resolve()
+
+
+def _run(*args: str, expect_fail: bool = False) -> None:
+    """Run `coexist ARGS` in process, echoing it like a shell session."""
+    from service.cli import app
+
+    print(f"\n$ coexist {shlex.join(args)}", flush=True)
+    try:
+        # Without standalone mode click returns a command's exit code instead of exiting.
+        code = int(app(list(args), standalone_mode=False) or 0)
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    except click.exceptions.Exit as exc:
+        code = exc.exit_code
+    except click.ClickException as exc:
+        exc.show()
+        code = exc.exit_code
+    sys.stdout.flush()
+    if (code != 0) != expect_fail:
+        raise SystemExit(f"demo step failed unexpectedly (exit {code}): coexist {shlex.join(args)}")
+    if expect_fail:
+        print(f"(exit code {code}, as expected)")
+
+
+def _write_policy(kind: str, env: dict[str, object], seed: int) -> list[str]:
+    shapes: dict[str, list[int]] = env["observation_shapes"]  # type: ignore[assignment]
+    view = {"task": "task", "interaction": "interaction", "goal_inference": "goal_inference"}[kind]
+    spec = paper_spec(kind, shapes[view], action_count=int(env["action_count"]),  # type: ignore[call-overload]
+                      goal_count=len(env["goals"]))  # type: ignore[arg-type]
+    weights = ROOT / f"{kind}-{seed}.safetensors"
+    weights.write_bytes(encode_safetensors(init_tensors(parse_spec(spec), seed)))
+    spec_path = ROOT / f"{kind}.spec.json"
+    spec_path.write_text(json.dumps(spec, indent=2))
+    return ["--weights", str(weights), "--spec", str(spec_path)]
+
+
+def main() -> None:
+    if ROOT.exists():
+        shutil.rmtree(ROOT)
+    ROOT.mkdir(parents=True)
+    os.environ["COEXIST_DATABASE_URL"] = f"sqlite:///{ROOT / 'store.sqlite'}"
+    os.environ["COEXIST_ARTIFACT_ROOT"] = str(ROOT / "artifacts")
+    os.environ.setdefault("COEXIST_USER", "demo-operator")
+    print(f"coexist demo — an embedded store in {ROOT}")
+    print("(the service, the trainer and evaluation arrive with later issues; the policies below "
+          "carry random weights)")
+
+    _run("store", "upgrade")
+    _run("store", "envs", "register", "--all")
+    _run("store", "envs")
+
+    from trainer import envs
+
+    cooking = envs.make("cooking").spec().as_dict()
+    meta = ROOT / "metadata.json"
+    meta.write_text(json.dumps({"seed": 1, "hyperparameters": {"lr": 3e-4, "gamma": 0.99},
+                                "metrics": {"note": "random weights for the demo"}}))
+    _run("store", "register", "cooking", "task", "tomato_lettuce",
+         *_write_policy("task", cooking, 1), "--metadata", str(meta), "--alias", "production")
+    _run("store", "register", "cooking", "task", "tomato_lettuce", *_write_policy("task", cooking, 2))
+    _run("store", "register", "cooking", "interaction", "bread_carrot",
+         *_write_policy("interaction", cooking, 3), "--trained-against",
+         "cooking/task/tomato_lettuce@1")
+    _run("store", "register", "cooking", "task", "not_a_recipe", *_write_policy("task", cooking, 4),
+         expect_fail=True)
+    (ROOT / "evil.pkl").write_bytes(b"\x80\x04\x95" + bytes(32))
+    _run("store", "register", "cooking", "task", "tomato_lettuce", "--weights",
+         str(ROOT / "evil.pkl"), "--spec", str(ROOT / "task.spec.json"), expect_fail=True)
+
+    _run("store", "list", "--env", "cooking")
+    _run("store", "show", "cooking/interaction/bread_carrot@1")
+    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "production", "2", "--expect", "1")
+    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "production", "1", "--expect", "1",
+         expect_fail=True)
+    _run("store", "deprecate", "cooking/task/tomato_lettuce@1", "--reason", "superseded by @2")
+    _run("store", "alias", "resolve", "cooking/task/tomato_lettuce", "production")
+    _run("store", "verify")
+
+    from policy_store.store import PolicyStore
+
+    store = PolicyStore.open()
+    digest = store.get_version("cooking/task/tomato_lettuce@2").digest
+    store.close()
+    victim = ROOT / "artifacts" / "sha256" / digest[:2] / digest
+    data = bytearray(victim.read_bytes())
+    data[-1] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    print(f"\n# flipping one byte of cooking/task/tomato_lettuce@2's artifact behind the store's back")
+    _run("store", "verify", expect_fail=True)
+    _run("store", "audit")
+    print(f"\nThe store is in {ROOT}; point COEXIST_DATABASE_URL at it to explore:\n"
+          f"  export COEXIST_DATABASE_URL={os.environ['COEXIST_DATABASE_URL']} "
+          f"COEXIST_ARTIFACT_ROOT={os.environ['COEXIST_ARTIFACT_ROOT']}\n"
+          "  .venv/bin/coexist store --help")
+
+
+if __name__ == "__main__":
+    main()

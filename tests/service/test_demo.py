@@ -1,0 +1,30 @@
+"""`make demo` runs end to end (in a temporary directory) and leaves a store that verifies, but for
+the byte it tampers with on purpose."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from policy_store.store import PolicyStore
+
+
+def test_demo_runs_and_leaves_an_inspectable_store(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("COEXIST_DEMO_DIR", str(tmp_path / "demo"))
+    import importlib
+
+    import service.demo as demo
+
+    importlib.reload(demo)  # ROOT is read from the environment at import
+    demo.main()
+    out = capsys.readouterr().out
+    assert "registered cooking/task/tomato_lettuce@2" in out
+    assert "checked 3 versions: 1 problem(s)" in out
+    store = PolicyStore.open(f"sqlite:///{tmp_path / 'demo' / 'store.sqlite'}",
+                             str(tmp_path / "demo" / "artifacts"))
+    assert store.resolve("cooking/task/tomato_lettuce", "production").number == 2
+    assert [ref for ref, _ in store.verify().problems] == ["cooking/task/tomato_lettuce@2"]
+    store.close()
