@@ -27,6 +27,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 from lbforaging.foraging.environment import ForagingEnv as _LbfEnv
+from numpy.typing import ArrayLike
 from pettingzoo import ParallelEnv
 
 from trainer.envs.base import GI_HISTORY, CoexistEnvMixin, EnvSpec
@@ -330,7 +331,7 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
 
     def set_state(
         self,
-        field: np.ndarray,
+        field: ArrayLike,
         positions: Sequence[tuple[int, int]],
         levels: Sequence[int],
     ) -> dict[str, np.ndarray]:
@@ -353,8 +354,10 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         for player, pos, level in zip(self._lbf.players, positions, levels, strict=True):
             player.position = (int(pos[0]), int(pos[1]))
             player.level = int(level)
-        # lbforaging caches each player's valid moves; refresh them for the new layout.
+        # lbforaging caches each player's valid moves and normalises rewards by the food it
+        # spawned: bring both in line with the new layout.
         self._lbf._gen_valid_moves()
+        self._lbf._food_spawned = float(grid.sum())
         self._food_total = int(grid.sum())
         obs = self._observe()
         self._history = [*self._history[1:], obs]

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 import gymnasium
 import numpy as np
 from gymnasium import spaces
+from numpy.typing import ArrayLike
 from pettingzoo import ParallelEnv
 
 from trainer.envs.base import GI_HISTORY, CoexistEnvMixin, EnvSpec
@@ -336,7 +337,7 @@ class ParticleEnv(ParallelEnv, CoexistEnvMixin):
         return GOALS[int(self._goal_idx[self._agent_index(agent)])]
 
     def set_state(
-        self, positions: np.ndarray, velocities: np.ndarray | None = None
+        self, positions: ArrayLike, velocities: ArrayLike | None = None
     ) -> dict[str, np.ndarray]:
         """Place the agents (for tests and scripted scenarios); returns the new task views."""
         self._require_started()
@@ -370,6 +371,14 @@ class ParticleEnv(ParallelEnv, CoexistEnvMixin):
         from PIL import Image, ImageDraw
 
         size = self.render_size
+        radius = max(3.0, size / 40)
+        # A margin of one agent radius keeps agents on the walls fully in the picture.
+        margin = radius + 1
+        scale = size - 2 * margin
+
+        def px(x: float, y: float) -> tuple[float, float]:
+            return margin + x * scale, margin + y * scale
+
         image = Image.new("RGB", (size, size), (255, 255, 255))
         draw = ImageDraw.Draw(image, "RGBA")
         for i, g in enumerate(self._goal_idx):
@@ -378,24 +387,21 @@ class ParticleEnv(ParallelEnv, CoexistEnvMixin):
                 (AREA_LO[g], AREA_HI[g], 50),
                 (PREFERRED_LO[g], PREFERRED_HI[g], 110),
             ):
-                draw.rectangle(
-                    [lo[0] * size, lo[1] * size, hi[0] * size - 1, hi[1] * size - 1],
-                    fill=(*colour, alpha),
-                )
+                draw.rectangle([px(*lo), px(*hi)], fill=(*colour, alpha))
         for k in range(1, RASTER):
-            line = k * size / RASTER
-            draw.line([(line, 0), (line, size)], fill=(190, 190, 190))
-            draw.line([(0, line), (size, line)], fill=(190, 190, 190))
-        radius = max(3.0, size / 40)
+            draw.line([px(k / RASTER, 0), px(k / RASTER, 1)], fill=(190, 190, 190))
+            draw.line([px(0, k / RASTER), px(1, k / RASTER)], fill=(190, 190, 190))
+        draw.rectangle([px(0, 0), px(1, 1)], outline=(90, 90, 90))
         for i, (x, y) in enumerate(self._pos):
             colour = _AGENT_COLOURS[i % len(_AGENT_COLOURS)]
-            cx, cy = x * size, y * size
+            cx, cy = px(x, y)
             draw.ellipse(
                 [cx - radius, cy - radius, cx + radius, cy + radius],
                 fill=colour,
                 outline=(0, 0, 0),
             )
-            vx, vy = self._vel[i] * self.velocity_horizon * size
+            # A tick towards where the velocity layer marks it (velocity_horizon ahead).
+            vx, vy = self._vel[i] * self.velocity_horizon * scale
             draw.line([(cx, cy), (cx + vx, cy + vy)], fill=(0, 0, 0), width=2)
         return np.asarray(image, dtype=np.uint8).copy()
 
