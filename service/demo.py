@@ -108,7 +108,7 @@ def main() -> None:
     data = bytearray(victim.read_bytes())
     data[-1] ^= 0xFF
     victim.write_bytes(bytes(data))
-    print(f"\n# flipping one byte of cooking/task/tomato_lettuce@2's artifact behind the store's back")
+    print("\n# flipping one byte of cooking/task/tomato_lettuce@2's artifact behind the store's back")
     _run("store", "verify", expect_fail=True)
     _run("store", "audit")
     print(f"\nThe store is in {ROOT}; point COEXIST_DATABASE_URL at it to explore:\n"

@@ -1,0 +1,23 @@
+"""Service configuration from ``COEXIST_*`` variables, validated once at start-up."""
+
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ServiceSettings(BaseSettings):
+    """How the online service runs. Store location: ``policy_store.config.StoreSettings``."""
+
+    model_config = SettingsConfigDict(env_prefix="COEXIST_", extra="ignore")
+
+    default_alias: str = Field(default="production", description="Alias served when a request names none.")
+    cache_bytes: int = Field(default=512 * 1024 * 1024, ge=1024,
+                             description="Byte budget of loaded policies (LRU beyond it).")
+    reload_interval_s: float = Field(default=0.5, gt=0, le=60,
+                                     description="How often aliases are re-read (hot reload).")
+    max_others: int = Field(default=16, ge=0, le=1024, description="Most other agents in one request.")
+    max_batch: int = Field(default=256, ge=1, le=65536, description="Most requests in one batch.")
+    max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="Largest request body.")
+    torch_threads: int = Field(default=1, ge=1, le=64,
+                               description="Intra-op threads; 1 is fastest for small nets under load.")

@@ -1,0 +1,585 @@
+"""The inference engine: resolve aliases, load policies on demand, blend — protocol-agnostic.
+
+One request is one focal agent's control step (:class:`service.schema.ActRequest`). The engine
+
+1. checks it against the environment's declared interface (shapes, goals, limits);
+2. resolves the task policy of the focal agent's goal, the interaction policies of every goal and,
+   when some other agent sends a history, the goal-inference model — through an alias (default
+   ``production``) or exact pins;
+3. evaluates all interaction policies as one stacked forward (every goal × every other agent);
+4. blends with :mod:`service.blending` and picks an action.
+
+Loaded policies live in an LRU cache bounded by bytes. A background poller re-reads the alias
+table every ``reload_interval_s``; when an alias moved, the new version is loaded (and the stack
+rebuilt) first and swapped in after, so requests in flight finish on what they started with and
+none fails. Replicas sharing a PostgreSQL store each poll it, so all follow within the interval.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from policy_store import errors as store_errors
+from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
+from policy_store.store import LoadedPolicy, PolicyStore
+from service.blending import Mode, blend_log, log_softmax
+from service.config import ServiceSettings
+from service.errors import (
+    InvalidRequestError,
+    NotFoundError,
+    ServiceError,
+    UnavailableError,
+    from_store_error,
+)
+from service.schema import ActRequest, ActResponse, OtherAgent, OtherResult
+from service.stacked import StackedPolicies
+
+log = logging.getLogger("coexist.engine")
+GOAL_PROBS_TOLERANCE = 1e-3
+MAX_ID_LENGTH = 128
+_MISSING = object()  # an alias (or policy) that does not exist — cached too, and re-polled
+_DEPRECATED = object()  # an alias pointing at a deprecated version
+
+
+@dataclass
+class EngineStats:
+    """Counters for /metrics."""
+
+    requests: int = 0
+    errors: int = 0
+    cache_hits: int = 0
+    cache_misses: int = 0
+    loads: int = 0
+    evictions: int = 0
+    reloads: int = 0
+    poll_failures: int = 0
+    last_poll_ok: float = 0.0
+    store_reachable: bool = True
+    by_mode: dict[str, int] = field(default_factory=dict)
+
+
+class ByteLRU:
+    """An LRU mapping bounded by the bytes of its values (thread-safe)."""
+
+    def __init__(self, budget: int, stats: EngineStats) -> None:
+        self.budget, self.stats = budget, stats
+        self._items: OrderedDict[Any, tuple[Any, int]] = OrderedDict()
+        self._lock = threading.Lock()
+        self.nbytes = 0
+
+    def get(self, key: Any) -> Any:
+        with self._lock:
+            item = self._items.get(key)
+            if item is None:
+                self.stats.cache_misses += 1
+                return None
+            self._items.move_to_end(key)
+            self.stats.cache_hits += 1
+            return item[0]
+
+    def put(self, key: Any, value: Any, nbytes: int) -> None:
+        with self._lock:
+            old = self._items.pop(key, None)
+            if old is not None:
+                self.nbytes -= old[1]
+            self._items[key] = (value, nbytes)
+            self.nbytes += nbytes
+            while self.nbytes > self.budget and len(self._items) > 1:
+                _, (_, size) = self._items.popitem(last=False)
+                self.nbytes -= size
+                self.stats.evictions += 1
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+@dataclass(frozen=True)
+class _InteractionSet:
+    """The interaction policies of one environment under one alias/pins, stacked."""
+
+    stack: StackedPolicies | None
+    goal_index: np.ndarray
+    """Indices (in the environment's goal order) of the goals the stack covers, in stack order."""
+    refs: dict[str, str]
+    skipped: list[str]
+
+
+class Engine:
+    """Serves blended action distributions from the policies of a store."""
+
+    def __init__(self, store: PolicyStore, settings: ServiceSettings | None = None) -> None:
+        self.store = store
+        self.settings = settings or ServiceSettings()
+        self.stats = EngineStats()
+        self._cache = ByteLRU(self.settings.cache_bytes, self.stats)
+        self._envs: dict[str, Environment] = {}
+        self._aliases: dict[tuple[str, str], Any] = {}
+        self._resolve_lock = threading.Lock()
+        self._rng = np.random.default_rng()
+        self._stop = threading.Event()
+        self._poller: threading.Thread | None = None
+        self.on_reload: Callable[[str, str, Any, Any], None] | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start following alias moves (hot reload)."""
+        if self._poller is None:
+            self._stop.clear()
+            self._poller = threading.Thread(target=self._poll_loop, name="coexist-reload",
+                                            daemon=True)
+            self._poller.start()
+
+    def stop(self) -> None:
+        """Stop the poller (requests keep working on what is loaded)."""
+        self._stop.set()
+        if self._poller is not None:
+            self._poller.join(timeout=5)
+            self._poller = None
+
+    def ready(self) -> tuple[bool, str]:
+        """Whether the engine can serve: the store answered the last poll (or the first call)."""
+        if self.stats.store_reachable:
+            return True, "ready"
+        return False, "degraded: the store is unreachable; serving policies already loaded"
+
+    @property
+    def loaded_bytes(self) -> int:
+        """Bytes of policies held in the cache."""
+        return self._cache.nbytes
+
+    @property
+    def loaded_items(self) -> int:
+        """Entries in the cache."""
+        return len(self._cache)
+
+    # -- requests ----------------------------------------------------------------------------
+
+    def act(self, request: ActRequest) -> ActResponse:
+        """Answer one control step; ServiceError subclasses for anything wrong."""
+        self.stats.requests += 1
+        try:
+            return self._act(request)
+        except ServiceError:
+            self.stats.errors += 1
+            raise
+
+    def act_batch(self, requests: Sequence[ActRequest]) -> list[ActResponse]:
+        """Answer many steps in order; a bad item fails the whole batch, naming its index."""
+        if len(requests) > self.settings.max_batch:
+            raise InvalidRequestError(
+                f"a batch holds at most {self.settings.max_batch} requests, got {len(requests)}",
+                "requests")
+        out = []
+        for i, req in enumerate(requests):
+            try:
+                out.append(self.act(req))
+            except ServiceError as exc:
+                where = f"requests[{i}]" + (f".{exc.field}" if exc.field else "")
+                raise type(exc)(f"requests[{i}]: {exc.message}", where) from None
+        return out
+
+    def _act(self, req: ActRequest) -> ActResponse:
+        env = self.environment(req.env)
+        mode = _mode(req.mode)
+        goals = env.goals
+        if req.goal not in goals:
+            raise InvalidRequestError(
+                f"unknown goal {req.goal!r} for {env.name}; known: {', '.join(goals)}", "goal")
+        obs = _vector(req.observation, env.observation_shapes["task"], "observation")
+        others = list(req.others)
+        if len(others) > self.settings.max_others:
+            raise InvalidRequestError(
+                f"at most {self.settings.max_others} other agents per request, got {len(others)}",
+                "others")
+        _check_ids(others)
+        alias = _alias(req.alias or self.settings.default_alias)
+        pins = _pins(req.versions, goals)
+
+        task_ref = self._ref(PolicyId(env.name, PolicyKind.TASK, req.goal), alias, pins.get("task"),
+                             "versions.task" if "task" in pins else "goal")
+        task_logp = log_softmax(self._single(task_ref, "policy").forward_shared(
+            torch.from_numpy(obs[None]))[0, 0].double().numpy())
+        versions: dict[str, Any] = {"task": task_ref}
+
+        goal_probs, gi_ref = self._goal_probs(env, others, alias, pins)
+        if gi_ref is not None:
+            versions["goal_inference"] = gi_ref
+
+        inter_logp = np.zeros((len(others), 0, env.action_count))
+        covered = np.zeros(0, dtype=np.int64)
+        skipped: list[str] = []
+        if others and mode is not Mode.TASK:
+            iset = self._interaction_set(env, alias, pins)
+            versions["interaction"] = iset.refs
+            skipped, covered = iset.skipped, iset.goal_index
+            views = np.stack([_vector(o.observation, env.observation_shapes["interaction"],
+                                      f"others[{i}].observation") for i, o in enumerate(others)])
+            assert iset.stack is not None
+            logits = iset.stack.forward_shared(torch.from_numpy(views))  # (Gc, n, A)
+            inter_logp = log_softmax(logits.double().numpy().transpose(1, 0, 2))
+        else:
+            for i, o in enumerate(others):
+                _vector(o.observation, env.observation_shapes["interaction"],
+                        f"others[{i}].observation")
+
+        result = blend_log(task_logp, inter_logp, goal_probs[:, covered], mode)
+        probs = result.probs
+        action = self._choose(probs, req.sample, req.seed)
+        weights = result.interaction_weights
+        others_out = [
+            OtherResult(
+                id=o.id,
+                goal_probs={g: float(goal_probs[i, k]) for k, g in enumerate(goals)},
+                weights={goals[int(k)]: float(weights[i, j]) for j, k in enumerate(covered)},
+            )
+            for i, o in enumerate(others)
+        ]
+        self.stats.by_mode[mode.value] = self.stats.by_mode.get(mode.value, 0) + 1
+        response = ActResponse(
+            probs=[float(p) for p in probs],
+            action=action,
+            task_weight=float(result.task_weight),
+            others=others_out,
+            versions=versions,
+            skipped_goals=skipped,
+        )
+        if req.explain:
+            inter_probs = np.exp(inter_logp)
+            response = ActResponse(
+                **{**response.__dict__,
+                   "task_probs": [float(p) for p in np.exp(task_logp)],
+                   "interaction_probs": {
+                       o.id: {goals[int(k)]: [float(p) for p in inter_probs[i, j]]
+                              for j, k in enumerate(covered)}
+                       for i, o in enumerate(others)}})
+        return response
+
+    def _choose(self, probs: np.ndarray, sample: bool, seed: int | None) -> int:
+        if not sample:
+            return int(np.argmax(probs))
+        if seed is not None and (isinstance(seed, bool) or not 0 <= seed < 2**63):
+            raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
+        rng = np.random.default_rng(seed) if seed is not None else self._rng
+        cdf = np.cumsum(probs)
+        return int(min(np.searchsorted(cdf, rng.random() * cdf[-1], side="right"),
+                       len(probs) - 1))
+
+    # -- goals of the others -----------------------------------------------------------------
+
+    def _goal_probs(
+        self, env: Environment, others: list[OtherAgent], alias: str, pins: dict[str, Any]
+    ) -> tuple[np.ndarray, str | None]:
+        goals = env.goals
+        out = np.zeros((len(others), len(goals)))
+        histories: list[tuple[int, np.ndarray]] = []
+        gi_shape = env.observation_shapes["goal_inference"]
+        for i, o in enumerate(others):
+            given = [x is not None for x in (o.history, o.goal, o.goal_probs)]
+            if sum(given) != 1:
+                raise InvalidRequestError(
+                    f"others[{i}]: give exactly one of history, goal or goal_probs "
+                    f"(got {sum(given)})", f"others[{i}]")
+            if o.goal is not None:
+                if o.goal not in goals:
+                    raise InvalidRequestError(
+                        f"others[{i}].goal: unknown goal {o.goal!r} for {env.name}",
+                        f"others[{i}].goal")
+                out[i, goals.index(o.goal)] = 1.0
+            elif o.goal_probs is not None:
+                out[i] = _goal_vector(o.goal_probs, goals, f"others[{i}].goal_probs")
+            else:
+                histories.append((i, _history(o.history, gi_shape, f"others[{i}].history")))
+        gi_ref = None
+        if histories:
+            gi_ref = self._ref(PolicyId(env.name, PolicyKind.GOAL_INFERENCE, ""), alias,
+                               pins.get("goal_inference"),
+                               "versions.goal_inference" if "goal_inference" in pins else "alias")
+            gi = self._single(gi_ref, "goal")
+            batch = torch.from_numpy(np.stack([h for _, h in histories]))
+            probs = np.exp(log_softmax(gi.forward_shared(batch)[0].double().numpy()))
+            for (i, _), p in zip(histories, probs, strict=True):
+                out[i] = p
+        return out, gi_ref
+
+    # -- resolution and loading --------------------------------------------------------------
+
+    def environment(self, name: str) -> Environment:
+        """The declared interface of an environment (cached: declarations never change)."""
+        env = self._envs.get(name)
+        if env is None:
+            if not isinstance(name, str) or not name:
+                raise InvalidRequestError("env must be a non-empty string", "env")
+            try:
+                env = self.store.get_environment(name)
+            except store_errors.StoreError as exc:
+                self._note_store_error(exc)
+                raise from_store_error(exc, "env") from None
+            self._envs[name] = env
+        return env
+
+    def _ref(self, pid: PolicyId, alias: str, pin: int | None, field_name: str) -> str:
+        if pin is not None:
+            return f"{pid.name}@{pin}"
+        key = (pid.name, alias)
+        number = self._aliases.get(key)
+        if number is None:
+            number = self._resolve_now(pid, alias)
+            self._aliases[key] = number
+        if number is _MISSING:
+            raise NotFoundError(f"no version of {pid.name} under alias {alias!r}", field_name)
+        if number is _DEPRECATED:
+            raise from_store_error(store_errors.DeprecatedVersionError(
+                f"alias {pid.name}:{alias} points at a deprecated version"), field_name)
+        return f"{pid.name}@{number}"
+
+    def _resolve_now(self, pid: PolicyId, alias: str) -> Any:
+        try:
+            return self.store.resolve(pid, alias).number
+        except store_errors.NotFoundError:
+            return _MISSING
+        except store_errors.DeprecatedVersionError:
+            return _DEPRECATED
+        except store_errors.StoreError as exc:
+            self._note_store_error(exc)
+            raise from_store_error(exc) from None
+
+    def _loaded(self, ref: str) -> LoadedPolicy:
+        key = ("weights", ref)
+        loaded = self._cache.get(key)
+        if loaded is None:
+            try:
+                loaded = self.store.load(ref)
+            except store_errors.NotFoundError as exc:
+                raise NotFoundError(str(exc), "versions") from None
+            except store_errors.StoreError as exc:
+                self._note_store_error(exc)
+                raise from_store_error(exc) from None
+            self.stats.loads += 1
+            self._cache.put(key, loaded, sum(t.nbytes for t in loaded.tensors.values()))
+        return loaded
+
+    def _single(self, ref: str, head: str) -> StackedPolicies:
+        key = ("single", ref, head)
+        stack = self._cache.get(key)
+        if stack is None:
+            loaded = self._loaded(ref)
+            stack = StackedPolicies(loaded.spec, [loaded.tensors], head)
+            self._cache.put(key, stack, stack.nbytes)
+        return stack
+
+    def _interaction_set(self, env: Environment, alias: str, pins: dict[str, Any]
+                         ) -> _InteractionSet:
+        pinned: dict[str, int] = pins.get("interaction", {})
+        refs: dict[str, str] = {}
+        skipped: list[str] = []
+        for goal in env.goals:
+            try:
+                refs[goal] = self._ref(PolicyId(env.name, PolicyKind.INTERACTION, goal), alias,
+                                       pinned.get(goal), f"versions.interaction.{goal}")
+            except NotFoundError:
+                if goal in pinned:
+                    raise
+                skipped.append(goal)
+        if not refs:
+            raise NotFoundError(
+                f"no interaction policies of {env.name} under alias {alias!r}: register them, "
+                "or use mode 'task'", "alias")
+        key = ("interaction", tuple(refs.values()))
+        iset = self._cache.get(key)
+        if iset is None:
+            loaded = [self._loaded(r) for r in refs.values()]
+            specs = {json_key(lp.spec.to_json()) for lp in loaded}
+            if len(specs) != 1:
+                # Different architectures cannot share one stack: group them would be the next
+                # step; until then, say so rather than serve something slower silently.
+                raise UnavailableError(
+                    f"the interaction policies of {env.name} under {alias!r} do not share one "
+                    "network spec; they cannot be stacked", "alias")
+            stack = StackedPolicies(loaded[0].spec, [lp.tensors for lp in loaded], "policy")
+            index = np.array([env.goals.index(g) for g in refs], dtype=np.int64)
+            iset = _InteractionSet(stack, index, refs, skipped)
+            self._cache.put(key, iset, stack.nbytes)
+        return iset
+
+    # -- hot reload --------------------------------------------------------------------------
+
+    def _poll_loop(self) -> None:
+        while not self._stop.wait(self.settings.reload_interval_s):
+            try:
+                self.poll_once()
+            except Exception:  # the poller must survive anything; the next round retries
+                log.exception("alias poll failed")
+
+    def poll_once(self) -> int:
+        """Re-read the alias table; load what moved, then swap it in. Returns how many moved."""
+        try:
+            table = self.store.list_aliases()
+        except store_errors.StoreError as exc:
+            self.stats.poll_failures += 1
+            self._note_store_error(exc)
+            return 0
+        self.stats.store_reachable = True
+        self.stats.last_poll_ok = time.time()
+        current = {(a.policy.name, a.name): (_DEPRECATED if a.version_deprecated else a.version)
+                   for a in table}
+        moved = {key: current.get(key, _MISSING) for key, old in list(self._aliases.items())
+                 if current.get(key, _MISSING) != old}
+        if not moved:
+            return 0
+        for (name, _alias), number in moved.items():
+            if isinstance(number, int):
+                try:
+                    self._loaded(f"{name}@{number}")  # load before the swap
+                except ServiceError:
+                    log.warning("could not preload %s@%s; it will load on first use", name, number)
+        with self._resolve_lock:
+            for key, number in moved.items():
+                old = self._aliases.get(key)
+                self._aliases[key] = number
+                self.stats.reloads += 1
+                log.info("alias %s:%s moved %s -> %s", key[0], key[1], _show(old), _show(number))
+                if self.on_reload is not None:
+                    self.on_reload(key[0], key[1], old, number)
+        self._prebuild_interaction_sets(moved)
+        return len(moved)
+
+    def _prebuild_interaction_sets(self, moved: Mapping[tuple[str, str], Any]) -> None:
+        for name, alias in {(n, a) for n, a in moved if "/interaction/" in n}:
+            env_name = name.split("/")[0]
+            env = self._envs.get(env_name)
+            if env is not None:
+                with contextlib.suppress(ServiceError):
+                    self._interaction_set(env, alias, {})
+
+    def _note_store_error(self, exc: Exception) -> None:
+        if isinstance(exc, store_errors.StoreUnavailableError):
+            self.stats.store_reachable = False
+
+
+def json_key(obj: Any) -> str:
+    """A canonical string for a JSON-able object (to compare specs)."""
+    import json
+
+    return json.dumps(obj, sort_keys=True)
+
+
+def _show(value: Any) -> str:
+    return "missing" if value is _MISSING else "deprecated" if value is _DEPRECATED else str(value)
+
+
+def _mode(value: str) -> Mode:
+    try:
+        return Mode(value)
+    except ValueError:
+        raise InvalidRequestError(
+            f"unknown mode {value!r}; known: {', '.join(m.value for m in Mode)}", "mode") from None
+
+
+def _alias(value: str) -> str:
+    try:
+        return check_name(value, "alias")
+    except store_errors.InvalidInputError as exc:
+        raise InvalidRequestError(str(exc), "alias") from None
+
+
+def _vector(values: Any, shape: Sequence[int], field_name: str) -> np.ndarray:
+    """A finite float32 vector of exactly prod(shape) values."""
+    try:
+        arr = np.asarray(values, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise InvalidRequestError(f"{field_name}: must be a list of numbers", field_name) from None
+    want = math.prod(shape)
+    if arr.size != want or (arr.ndim != 1 and tuple(arr.shape) != tuple(shape)):
+        dims = "×".join(map(str, shape))
+        raise InvalidRequestError(
+            f"{field_name}: expected {want} values ({dims}, flat row-major), got {arr.size}",
+            field_name)
+    if not np.isfinite(arr).all():
+        raise InvalidRequestError(f"{field_name}: holds NaN or infinity", field_name)
+    return np.ascontiguousarray(arr.reshape(-1))
+
+
+def _history(values: Any, gi_shape: Sequence[int], field_name: str) -> np.ndarray:
+    steps = gi_shape[0]
+    if values is None or len(values) != steps:
+        got = "none" if values is None else len(values)
+        raise InvalidRequestError(
+            f"{field_name}: expected the last {steps} observations, oldest first, got {got}",
+            field_name)
+    return np.concatenate([_vector(v, gi_shape[1:], f"{field_name}[{k}]")
+                           for k, v in enumerate(values)])
+
+
+def _goal_vector(probs: Mapping[str, float], goals: Sequence[str], field_name: str) -> np.ndarray:
+    if not isinstance(probs, Mapping) or not probs:
+        raise InvalidRequestError(f"{field_name}: must map goals to probabilities", field_name)
+    out = np.zeros(len(goals))
+    for goal, p in probs.items():
+        if goal not in goals:
+            raise InvalidRequestError(f"{field_name}: unknown goal {goal!r}", field_name)
+        if isinstance(p, bool) or not isinstance(p, int | float) or not math.isfinite(p) or p < 0:
+            raise InvalidRequestError(
+                f"{field_name}: probability of {goal!r} must be a finite number ≥ 0, got {p!r}",
+                field_name)
+        out[goals.index(goal)] = p
+    total = out.sum()
+    if abs(total - 1.0) > GOAL_PROBS_TOLERANCE:
+        raise InvalidRequestError(f"{field_name}: probabilities sum to {total:.6g}, not 1",
+                                  field_name)
+    return out / total
+
+
+def _check_ids(others: Sequence[OtherAgent]) -> None:
+    seen: set[str] = set()
+    for i, o in enumerate(others):
+        if not isinstance(o.id, str) or not o.id or len(o.id) > MAX_ID_LENGTH:
+            raise InvalidRequestError(
+                f"others[{i}].id: must be a non-empty string of at most {MAX_ID_LENGTH} characters",
+                f"others[{i}].id")
+        if o.id in seen:
+            raise InvalidRequestError(f"others[{i}].id: duplicate id {o.id!r}", f"others[{i}].id")
+        seen.add(o.id)
+
+
+def _pins(versions: Mapping[str, Any] | None, goals: Sequence[str]) -> dict[str, Any]:
+    if versions is None:
+        return {}
+    if not isinstance(versions, Mapping):
+        raise InvalidRequestError("versions: must be an object", "versions")
+    unknown = set(versions) - {"task", "interaction", "goal_inference"}
+    if unknown:
+        raise InvalidRequestError(f"versions: unknown key(s) {sorted(unknown)}", "versions")
+    out: dict[str, Any] = {}
+    for key in ("task", "goal_inference"):
+        if versions.get(key) is not None:
+            out[key] = _version_number(versions[key], f"versions.{key}")
+    inter = versions.get("interaction")
+    if inter is not None:
+        if not isinstance(inter, Mapping):
+            raise InvalidRequestError("versions.interaction: must map goals to versions",
+                                      "versions.interaction")
+        for goal, number in inter.items():
+            if goal not in goals:
+                raise InvalidRequestError(f"versions.interaction: unknown goal {goal!r}",
+                                          "versions.interaction")
+            out.setdefault("interaction", {})[goal] = _version_number(
+                number, f"versions.interaction.{goal}")
+    return out
+
+
+def _version_number(value: Any, field_name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise InvalidRequestError(f"{field_name}: must be a version number ≥ 1", field_name)
+    return value

@@ -1,0 +1,223 @@
+"""The engine: the same numbers as evaluating each policy module by hand, and every bad input."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from policy_store.store import PolicyStore
+from service.blending import blend_log, log_softmax
+from service.config import ServiceSettings
+from service.engine import Engine
+from service.errors import InvalidRequestError, NotFoundError, NotServableError
+from service.schema import ActRequest, OtherAgent
+
+OBS = 18  # the toy env's 2×3×3 view
+GOALS = ["red", "green", "blue"]
+
+
+def _obs(seed: int, n: int = OBS) -> list[float]:
+    return np.random.default_rng(seed).uniform(0, 1, n).astype(np.float32).tolist()
+
+
+def _request(**changes: object) -> ActRequest:
+    base: dict[str, object] = dict(
+        env="toy", goal="red", observation=_obs(0),
+        others=[OtherAgent("a", _obs(1), goal_probs={"red": 0.2, "green": 0.3, "blue": 0.5}),
+                OtherAgent("b", _obs(2), history=[_obs(3), _obs(4), _obs(5)])],
+        sample=False)
+    base.update(changes)
+    return ActRequest(**base)  # type: ignore[arg-type]
+
+
+def _logp(store: PolicyStore, ref: str, x: list[float] | np.ndarray, head: str = "policy"
+          ) -> np.ndarray:
+    module = store.load(ref).build_module()
+    with torch.no_grad():
+        out = module(torch.tensor(np.asarray(x, dtype=np.float32)).reshape(1, -1))[head]
+    return log_softmax(out[0].double().numpy())
+
+
+def test_act_equals_the_modules_evaluated_one_by_one(engine: Engine, toy_store: PolicyStore) -> None:
+    req = _request(explain=True)
+    got = engine.act(req)
+    task = _logp(toy_store, "toy/task/red@1", req.observation)
+    inter = np.stack([[_logp(toy_store, f"toy/interaction/{g}@1", o.observation) for g in GOALS]
+                      for o in req.others])
+    gi = np.exp(_logp(toy_store, "toy/goal_inference@1",
+                      np.concatenate(req.others[1].history), "goal"))  # type: ignore[arg-type]
+    goal_probs = np.array([[0.2, 0.3, 0.5], gi])
+    want = blend_log(task, inter, goal_probs, "entropy")
+    np.testing.assert_allclose(got.probs, want.probs, atol=1e-5)
+    assert got.task_weight == pytest.approx(want.task_weight, abs=1e-5)
+    assert got.action == int(np.argmax(want.probs))
+    assert got.others[1].goal_probs == pytest.approx(dict(zip(GOALS, gi, strict=True)), abs=1e-5)
+    assert sum(w for o in got.others for w in o.weights.values()) == pytest.approx(1.0)
+    assert got.versions == {
+        "task": "toy/task/red@1", "goal_inference": "toy/goal_inference@1",
+        "interaction": {g: f"toy/interaction/{g}@1" for g in GOALS}}
+    np.testing.assert_allclose(got.task_probs, np.exp(task), atol=1e-6)  # type: ignore[arg-type]
+    np.testing.assert_allclose(got.interaction_probs["a"]["blue"], np.exp(inter[0, 2]),  # type: ignore[index]
+                               atol=1e-6)
+
+
+def test_modes_known_goals_and_no_others(engine: Engine, toy_store: PolicyStore) -> None:
+    task = np.exp(_logp(toy_store, "toy/task/red@1", _obs(0)))
+    alone = engine.act(_request(others=[]))
+    np.testing.assert_allclose(alone.probs, task, atol=1e-6)
+    assert alone.task_weight == 1.0 and "interaction" not in alone.versions
+    only_task = engine.act(_request(mode="task"))
+    np.testing.assert_allclose(only_task.probs, task, atol=1e-6)
+    equal = engine.act(_request(mode="equal"))
+    assert equal.task_weight == 0.5
+    known = engine.act(_request(others=[OtherAgent("a", _obs(1), goal="green")]))
+    assert known.others[0].goal_probs == {"red": 0.0, "green": 1.0, "blue": 0.0}
+    assert set(known.others[0].weights) == set(GOALS)
+    assert known.others[0].weights["red"] == 0.0 and known.others[0].weights["blue"] == 0.0
+
+
+def test_sampling_is_reproducible_with_a_seed(engine: Engine) -> None:
+    actions = [engine.act(_request(sample=True, seed=7)).action for _ in range(5)]
+    assert len(set(actions)) == 1
+    spread = {engine.act(_request(sample=True, seed=s)).action for s in range(60)}
+    assert len(spread) > 1  # different seeds, different draws from the same distribution
+
+
+def test_pins_select_exact_versions(engine: Engine, toy_store: PolicyStore) -> None:
+    pinned = engine.act(_request(others=[], versions={"task": 2}))
+    assert pinned.versions["task"] == "toy/task/red@2"
+    np.testing.assert_allclose(pinned.probs, np.exp(_logp(toy_store, "toy/task/red@2", _obs(0))),
+                               atol=1e-6)
+    with pytest.raises(NotFoundError, match="toy/task/red@9") as err:
+        engine.act(_request(versions={"task": 9}))
+    assert err.value.field == "versions"
+
+
+@pytest.mark.parametrize(
+    ("changes", "error", "field", "message"),
+    [
+        ({"env": "nowhere"}, NotFoundError, "env", "unknown environment 'nowhere'"),
+        ({"goal": "purple"}, InvalidRequestError, "goal", "unknown goal 'purple'"),
+        ({"observation": [0.0] * 17}, InvalidRequestError, "observation", "expected 18 values"),
+        ({"observation": [float("nan")] * 18}, InvalidRequestError, "observation", "NaN"),
+        ({"observation": ["x"] * 18}, InvalidRequestError, "observation", "list of numbers"),
+        ({"mode": "greedy"}, InvalidRequestError, "mode", "unknown mode 'greedy'"),
+        ({"alias": "nope"}, NotFoundError, "goal", "no version of toy/task/red under alias 'nope'"),
+        ({"alias": "Bad Alias"}, InvalidRequestError, "alias", "invalid alias"),
+        ({"others": [OtherAgent("a", _obs(1), goal="red"), OtherAgent("a", _obs(2), goal="red")]},
+         InvalidRequestError, "others[1].id", "duplicate id 'a'"),
+        ({"others": [OtherAgent(f"o{i}", _obs(i), goal="red") for i in range(17)]},
+         InvalidRequestError, "others", "at most 16"),
+        ({"others": [OtherAgent("a", _obs(1))]}, InvalidRequestError, "others[0]",
+         "exactly one of history, goal or goal_probs (got 0)"),
+        ({"others": [OtherAgent("a", _obs(1), goal="red", goal_probs={"red": 1.0})]},
+         InvalidRequestError, "others[0]", "(got 2)"),
+        ({"others": [OtherAgent("a", _obs(1), history=[_obs(2), _obs(3)])]},
+         InvalidRequestError, "others[0].history", "last 3 observations"),
+        ({"others": [OtherAgent("a", _obs(1), history=[_obs(2), _obs(3), _obs(4, 5)])]},
+         InvalidRequestError, "others[0].history[2]", "expected 18 values"),
+        ({"others": [OtherAgent("a", _obs(1), goal_probs={"red": 0.5, "green": 0.4})]},
+         InvalidRequestError, "others[0].goal_probs", "sum to 0.9"),
+        ({"others": [OtherAgent("a", _obs(1), goal_probs={"red": -0.5, "green": 1.5})]},
+         InvalidRequestError, "others[0].goal_probs", "≥ 0"),
+        ({"others": [OtherAgent("a", _obs(1), goal_probs={"mauve": 1.0})]},
+         InvalidRequestError, "others[0].goal_probs", "unknown goal 'mauve'"),
+        ({"others": [OtherAgent("a", _obs(1), goal="mauve")]},
+         InvalidRequestError, "others[0].goal", "unknown goal 'mauve'"),
+        ({"others": [OtherAgent("a", _obs(1, 4), goal="red")]},
+         InvalidRequestError, "others[0].observation", "expected 18 values"),
+        ({"versions": {"task": 0}}, InvalidRequestError, "versions.task", "version number"),
+        ({"versions": {"critic": 1}}, InvalidRequestError, "versions", "unknown key"),
+        ({"seed": -1, "sample": True}, InvalidRequestError, "seed", "non-negative"),
+    ],
+)
+def test_bad_requests_name_the_field(
+    engine: Engine, changes: dict[str, object], error: type[Exception], field: str, message: str
+) -> None:
+    with pytest.raises(error) as err:
+        engine.act(_request(**changes))
+    assert err.value.field == field  # type: ignore[attr-defined]
+    assert message in str(err.value)
+
+
+def test_a_bad_batch_item_names_its_index(engine: Engine) -> None:
+    good = _request()
+    assert len(engine.act_batch([good, good])) == 2
+    with pytest.raises(InvalidRequestError, match=r"requests\[1\]: unknown goal") as err:
+        engine.act_batch([good, _request(goal="purple")])
+    assert err.value.field == "requests[1].goal"
+
+
+def test_missing_and_deprecated_policies(engine: Engine, toy_store: PolicyStore) -> None:
+    toy_store.delete_alias("toy/interaction/blue", "production", actor="op")
+    partial = engine.act(_request())
+    assert partial.skipped_goals == ["blue"] and set(partial.others[0].weights) == {"red", "green"}
+    toy_store.deprecate("toy/task/green@1", actor="op")
+    with pytest.raises(NotServableError, match="deprecated"):
+        engine.act(_request(goal="green"))
+    for goal in ("red", "green"):
+        toy_store.delete_alias(f"toy/interaction/{goal}", "production", actor="op")
+    fresh = Engine(toy_store)
+    with pytest.raises(NotFoundError, match="no interaction policies"):
+        fresh.act(_request())
+    assert fresh.act(_request(mode="task")).probs  # task mode needs none
+
+
+def test_an_alias_move_is_served_after_one_poll(engine: Engine, toy_store: PolicyStore) -> None:
+    assert engine.act(_request()).versions["task"] == "toy/task/red@1"
+    toy_store.set_alias("toy/task/red", "production", 2, actor="op")
+    assert engine.act(_request()).versions["task"] == "toy/task/red@1"  # not polled yet
+    assert engine.poll_once() == 1
+    assert engine.act(_request()).versions["task"] == "toy/task/red@2"
+    assert engine.poll_once() == 0
+
+
+def test_hot_reload_under_load_fails_no_request_and_lands_within_two_seconds(
+    engine: Engine, toy_store: PolicyStore
+) -> None:
+    engine.start()
+    failures: list[BaseException] = []
+    seen: set[str] = set()
+    stop = threading.Event()
+
+    def hammer() -> None:
+        while not stop.is_set():
+            try:
+                seen.add(engine.act(_request()).versions["task"])
+            except BaseException as exc:  # noqa: BLE001 - any failure counts
+                failures.append(exc)
+
+    workers = [threading.Thread(target=hammer) for _ in range(3)]
+    for w in workers:
+        w.start()
+    lags = []
+    try:
+        for target in (2, 1, 2, 1, 2):
+            toy_store.set_alias("toy/task/red", "production", target, actor="op")
+            moved_at = time.monotonic()
+            while engine.act(_request()).versions["task"] != f"toy/task/red@{target}":
+                assert time.monotonic() - moved_at < 2.0, "the move was not served within 2 s"
+                time.sleep(0.01)
+            lags.append(time.monotonic() - moved_at)
+    finally:
+        stop.set()
+        for w in workers:
+            w.join()
+    assert failures == []
+    assert seen == {"toy/task/red@1", "toy/task/red@2"}
+    assert max(lags) < 2.0
+
+
+def test_the_cache_stays_within_its_byte_budget(toy_store: PolicyStore) -> None:
+    unlimited = Engine(toy_store)
+    want = unlimited.act(_request()).probs
+    tight = Engine(toy_store, ServiceSettings(cache_bytes=4096))
+    for _ in range(3):
+        np.testing.assert_allclose(tight.act(_request()).probs, want, atol=1e-6)
+    assert tight.stats.evictions > 0
+    assert unlimited.stats.evictions == 0
+    assert tight.loaded_bytes < unlimited.loaded_bytes
