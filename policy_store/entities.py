@@ -155,6 +155,8 @@ class Alias:
     version: int
     updated_at: datetime
     updated_by: str
+    version_deprecated: bool = False
+    """Whether the version it points at is deprecated (then the alias does not resolve)."""
 
 
 @dataclass(frozen=True)

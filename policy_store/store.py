@@ -558,16 +558,17 @@ class PolicyStore:
     @_domain_errors
     def list_aliases(self, policy: str | PolicyId | None = None) -> list[Alias]:
         """The aliases of one policy, or of every policy."""
-        q = select(AliasRow, PolicyRow, VersionRow.number).join(
+        q = select(AliasRow, PolicyRow, VersionRow.number, VersionRow.deprecated_at).join(
             PolicyRow, AliasRow.policy_id == PolicyRow.id
         ).join(VersionRow, AliasRow.version_id == VersionRow.id)
         with db.transaction(self._engine, write=False) as s:
             if policy is not None:
                 q = q.where(PolicyRow.id == _policy_row(s, _as_policy_id(policy)).id)
             found = list(s.execute(q.order_by(AliasRow.id)))
-            names = _policy_ids(s, [prow.id for _, prow, _ in found])
-            return [Alias(names[prow.id], arow.name, number, _utc(arow.updated_at), arow.updated_by)
-                    for arow, prow, number in found]
+            names = _policy_ids(s, [prow.id for _, prow, _, _ in found])
+            return [Alias(names[prow.id], arow.name, number, _utc(arow.updated_at), arow.updated_by,
+                          deprecated is not None)
+                    for arow, prow, number, deprecated in found]
 
     # -- audit -------------------------------------------------------------------------------
 

@@ -11,6 +11,10 @@ The framework needs three observation views of one world state (DESIGN.md, "The 
 Simulators and robots call these to build the service's per-step request, so their shapes are
 part of the environment's declared interface (``observation_shapes``) and are registered in the
 policy store with the environment.
+
+Every environment takes the option ``n_agents`` (agent ``agent_0`` is the focal agent) and
+``reset(seed=..., options={"goals": ...})``. Observations returned by ``reset``/``step`` may share
+memory with the environment's goal-inference history: copy them before modifying them in place.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from typing import Any
 import numpy as np
 
 GI_HISTORY = 3
-"""How many of another agent's last observations the goal-inference model sees (the paper's s_t, s_{t-1}, s_{t-2})."""
+"""How many of another agent's last observations the GI model sees (the paper's s_t, s_{t-1}, s_{t-2})."""
 
 VIEWS = ("task", "interaction", "goal_inference")
 
