@@ -5,6 +5,8 @@ Heavy imports (torch, the environments) happen inside commands, so `coexist --he
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
 from policy_store.cli import app as store_app
@@ -18,6 +20,50 @@ app = typer.Typer(
 )
 app.add_typer(store_app, name="store")
 app.add_typer(env_app, name="env")
+
+
+@app.command()
+def serve(
+    rest_port: Annotated[int, typer.Option(help="REST port (FastAPI).")] = 8000,
+    grpc_port: Annotated[int, typer.Option(help="gRPC port; 0 disables gRPC.")] = 50051,
+    host: Annotated[str, typer.Option(help="Address to bind both APIs to.")] = "127.0.0.1",
+    grace: Annotated[float, typer.Option(help="Seconds to drain requests in flight on SIGTERM.")] = 10.0,
+    database_url: Annotated[str | None, typer.Option(envvar="COEXIST_DATABASE_URL")] = None,
+    artifact_root: Annotated[str | None, typer.Option(envvar="COEXIST_ARTIFACT_ROOT")] = None,
+    log_level: Annotated[str, typer.Option(help="debug | info | warning")] = "info",
+) -> None:
+    """Serve blended action distributions over REST and gRPC until SIGTERM, then drain."""
+    import asyncio
+    import logging
+
+    from pydantic import ValidationError
+
+    from policy_store.errors import StoreError
+    from policy_store.store import PolicyStore
+    from service.config import ServiceSettings
+    from service.serve import ServeOptions
+    from service.serve import serve as run
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    try:
+        settings = ServiceSettings()
+        store = PolicyStore.open(database_url, artifact_root)
+    except ValidationError as exc:
+        typer.echo(f"error: bad configuration: {exc}", err=True)
+        raise typer.Exit(2) from None
+    except StoreError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    options = ServeOptions(rest_host=host, rest_port=rest_port, grpc_host=host,
+                           grpc_port=grpc_port or None, grace_s=grace, log_level=log_level)
+    try:
+        asyncio.run(run(store, settings, options))
+    except OSError as exc:
+        typer.echo(f"error: cannot listen: {exc}", err=True)
+        raise typer.Exit(1) from None
+    finally:
+        store.close()
 
 
 def main() -> None:

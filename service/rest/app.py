@@ -1,0 +1,237 @@
+"""The REST API: ``POST /v1/act``, ``POST /v1/act/batch``, health, readiness, metrics, OpenAPI.
+
+Errors are RFC 9457 problem details (``application/problem+json``) naming the field; bad input is
+a 4xx, never a 500. Bodies are parsed straight from bytes by pydantic-core (``model_validate_json``)
+and answers encoded with orjson: the per-step path does no more work than it must.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Awaitable, Callable, Iterator
+from typing import Any, TypeVar
+
+import orjson
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import Response
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from prometheus_client.registry import Collector
+from pydantic import BaseModel, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.config import ServiceSettings
+from service.engine import Engine
+from service.errors import InvalidRequestError, PayloadTooLargeError, ServiceError
+from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
+
+PROBLEM = "application/problem+json"
+M = TypeVar("M", bound=BaseModel)
+LATENCY_BUCKETS = (0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0)
+
+
+def problem(status: int, title: str, detail: str, field: str | None = None) -> Response:
+    """An RFC 9457 problem+json response."""
+    body: dict[str, Any] = {
+        "type": f"urn:coexist:problem:{title.lower().replace(' ', '-')}",
+        "title": title,
+        "status": status,
+        "detail": detail,
+    }
+    if field is not None:
+        body["field"] = field
+    return Response(orjson.dumps(body), status_code=status, media_type=PROBLEM)
+
+
+def service_problem(exc: ServiceError) -> Response:
+    """The problem response for a service error."""
+    return problem(exc.status, exc.title, exc.message, exc.field)
+
+
+def _field_of(loc: tuple[Any, ...]) -> str:
+    """('others', 0, 'observation') → 'others[0].observation' (the engine's way of naming fields)."""
+    out = ""
+    for part in loc:
+        if part in ("body",):
+            continue
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def validation_problem(errors: list[Any]) -> Response:
+    """A 422 problem for pydantic errors: the first error, its field named."""
+    first = errors[0]
+    field = _field_of(tuple(first.get("loc", ())))
+    detail = f"{field}: {first.get('msg', 'invalid')}" if field else str(first.get("msg"))
+    if first.get("type") == "json_invalid":
+        return problem(400, "Malformed JSON", f"the body is not valid JSON: {first.get('msg')}")
+    return problem(422, "Invalid request", detail, field or None)
+
+
+class _EngineCollector(Collector):
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+
+    def collect(self) -> Iterator[Any]:
+        s = self.engine.stats
+        for name, value, doc in [
+            ("coexist_cache_hits", s.cache_hits, "Policy cache hits."),
+            ("coexist_cache_misses", s.cache_misses, "Policy cache misses."),
+            ("coexist_policy_loads", s.loads, "Policies loaded from the store."),
+            ("coexist_cache_evictions", s.evictions, "Cache entries evicted (byte budget)."),
+            ("coexist_alias_reloads", s.reloads, "Alias moves picked up (hot reload)."),
+            ("coexist_store_poll_failures", s.poll_failures, "Failed alias polls."),
+        ]:
+            yield CounterMetricFamily(name, doc, value=value)
+        yield GaugeMetricFamily("coexist_loaded_bytes", "Bytes of loaded policies.",
+                                value=self.engine.loaded_bytes)
+        yield GaugeMetricFamily("coexist_loaded_entries", "Entries in the policy cache.",
+                                value=self.engine.loaded_items)
+        yield GaugeMetricFamily("coexist_store_reachable", "1 when the store answered last.",
+                                value=1.0 if s.store_reachable else 0.0)
+
+
+def create_app(engine: Engine, settings: ServiceSettings | None = None) -> FastAPI:
+    """The FastAPI application over ``engine``."""
+    settings = settings or engine.settings
+    app = FastAPI(
+        title="coexist",
+        version="0.1.0",
+        description="Entropy-based blending of task and interaction policies, one control step "
+                    "at a time. Errors are RFC 9457 problem details.",
+    )
+    app.state.engine = engine
+    app.state.draining = False
+    registry = CollectorRegistry()
+    requests = Counter("coexist_requests", "Requests by route and status.", ["route", "status"],
+                       registry=registry)
+    latency = Histogram("coexist_request_seconds", "Request latency by route.", ["route"],
+                        buckets=LATENCY_BUCKETS, registry=registry)
+    registry.register(_EngineCollector(engine))
+    app.state.metrics_registry = registry
+    problem_responses: dict[int | str, dict[str, Any]] = {
+        code: {"model": Problem, "content": {PROBLEM: {}}} for code in (400, 404, 409, 413, 422, 503)
+    }
+
+    async def read_model(request: Request, model: type[M]) -> M:
+        declared = request.headers.get("content-length")
+        if declared is not None and declared.isdigit() and int(declared) > settings.max_body_bytes:
+            raise PayloadTooLargeError(
+                f"the body has {declared} bytes; the limit is {settings.max_body_bytes}")
+        chunks, size = [], 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > settings.max_body_bytes:
+                raise PayloadTooLargeError(f"the body is over the limit of {settings.max_body_bytes} bytes")
+            chunks.append(chunk)
+        return model.model_validate_json(b"".join(chunks))
+
+    def timed(route: str, handler: Callable[[Request], Awaitable[Response]]
+              ) -> Callable[[Request], Awaitable[Response]]:
+        async def run(request: Request) -> Response:
+            t0 = time.perf_counter()
+            try:
+                response = await handler(request)
+            except ServiceError as exc:
+                response = service_problem(exc)
+            except ValidationError as exc:
+                response = validation_problem(exc.errors())
+            requests.labels(route, str(response.status_code)).inc()
+            latency.labels(route).observe(time.perf_counter() - t0)
+            return response
+
+        return run
+
+    async def _act(request: Request) -> Response:
+        body = await read_model(request, ActRequestIn)
+        answer = engine.act(body.to_request())
+        return Response(orjson.dumps(answer.to_dict()), media_type="application/json")
+
+    async def _act_batch(request: Request) -> Response:
+        body = await read_model(request, ActBatchIn)
+        if len(body.requests) > settings.max_batch:
+            raise InvalidRequestError(
+                f"a batch holds at most {settings.max_batch} requests, got {len(body.requests)}",
+                "requests")
+        answers = engine.act_batch([r.to_request() for r in body.requests])
+        return Response(orjson.dumps({"responses": [a.to_dict() for a in answers]}),
+                        media_type="application/json")
+
+    act_run, batch_run = timed("/v1/act", _act), timed("/v1/act/batch", _act_batch)
+    body_doc = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
+        "$ref": "#/components/schemas/ActRequestIn"}}}}}
+    batch_doc = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
+        "$ref": "#/components/schemas/ActBatchIn"}}}}}
+
+    @app.post("/v1/act", response_model=ActResponseOut, responses=problem_responses,
+              openapi_extra=body_doc, summary="Blend one control step")
+    async def act(request: Request) -> Response:
+        """Observation of the focal agent and whoever is present → blended action distribution."""
+        return await act_run(request)
+
+    @app.post("/v1/act/batch", response_model=ActBatchOut, responses=problem_responses,
+              openapi_extra=batch_doc, summary="Blend many control steps, in order")
+    async def act_batch(request: Request) -> Response:
+        """A bad item makes the whole batch a 4xx naming its index (``requests[i]...``)."""
+        return await batch_run(request)
+
+    @app.get("/healthz", summary="Liveness")
+    async def healthz() -> dict[str, str]:
+        """The process is up."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", summary="Readiness", responses={503: {"description": "Not ready"}})
+    async def readyz() -> Response:
+        """Ready to serve: the store answered, and the server is not draining."""
+        if app.state.draining:
+            return Response(orjson.dumps({"status": "draining"}), status_code=503,
+                            media_type="application/json")
+        ok, detail = engine.ready()
+        return Response(orjson.dumps({"status": detail}), status_code=200 if ok else 503,
+                        media_type="application/json")
+
+    @app.get("/metrics", summary="Prometheus metrics")
+    async def metrics() -> Response:
+        """Requests, latency histograms, cache hits, loaded bytes, reloads."""
+        return Response(generate_latest(registry), media_type="text/plain; version=0.0.4")
+
+    # The documented schemas must exist in the OpenAPI components even though the routes
+    # parse raw bytes themselves.
+    original_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = original_openapi()
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for model in (ActRequestIn, ActBatchIn):
+                full = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                for name, sub in full.pop("$defs", {}).items():
+                    components.setdefault(name, sub)
+                components[model.__name__] = full
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> Response:
+        return validation_problem(list(exc.errors()))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> Response:
+        titles = {404: "Not found", 405: "Method not allowed"}
+        return problem(exc.status_code, titles.get(exc.status_code, "HTTP error"), str(exc.detail))
+
+    @app.exception_handler(ServiceError)
+    async def _service(_: Request, exc: ServiceError) -> Response:
+        return service_problem(exc)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception) -> Response:
+        return problem(500, "Internal error", f"unexpected {type(exc).__name__}; see the server log")
+
+    return app

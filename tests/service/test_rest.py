@@ -1,0 +1,150 @@
+"""The REST adapter: the engine's answers over HTTP, and problem+json for every bad input."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.engine import Engine
+from service.rest import create_app
+from service.schema import ActRequest, OtherAgent
+
+OBS = 18
+
+
+def _obs(seed: int, n: int = OBS) -> list[float]:
+    return np.random.default_rng(seed).uniform(0, 1, n).round(4).tolist()
+
+
+def _body(**changes: Any) -> dict[str, Any]:
+    body: dict[str, Any] = {
+        "env": "toy", "goal": "red", "observation": _obs(0), "sample": False,
+        "others": [{"id": "a", "observation": _obs(1), "goal_probs": {"red": 0.2, "blue": 0.8}},
+                   {"id": "b", "observation": _obs(2), "history": [_obs(3), _obs(4), _obs(5)]}],
+    }
+    body.update(changes)
+    return body
+
+
+@pytest.fixture
+def client(engine: Engine) -> Iterator[TestClient]:
+    with TestClient(create_app(engine)) as c:
+        yield c
+
+
+def test_act_over_http_equals_the_engine(client: TestClient, engine: Engine) -> None:
+    r = client.post("/v1/act", json=_body(explain=True))
+    assert r.status_code == 200, r.text
+    got = r.json()
+    b = _body()
+    want = engine.act(ActRequest(
+        env="toy", goal="red", observation=b["observation"], sample=False, explain=True,
+        others=[OtherAgent("a", b["others"][0]["observation"], goal_probs={"red": 0.2, "blue": 0.8}),
+                OtherAgent("b", b["others"][1]["observation"], history=b["others"][1]["history"])]))
+    np.testing.assert_allclose(got["probs"], want.probs, atol=1e-7)
+    assert got["action"] == want.action
+    assert got["versions"] == want.versions
+    assert got["others"][0]["weights"] == pytest.approx(want.others[0].weights)
+    assert set(got["interaction_probs"]) == {"a", "b"}
+
+
+def test_batch_answers_in_order_and_names_a_bad_index(client: TestClient) -> None:
+    one = client.post("/v1/act", json=_body(goal="blue")).json()
+    r = client.post("/v1/act/batch", json={"requests": [_body(), _body(goal="blue")]})
+    assert r.status_code == 200
+    responses = r.json()["responses"]
+    assert [x["versions"]["task"] for x in responses] == ["toy/task/red@1", "toy/task/blue@1"]
+    assert responses[1]["probs"] == pytest.approx(one["probs"])
+    bad = client.post("/v1/act/batch", json={"requests": [_body(), _body(goal="mauve")]})
+    assert bad.status_code == 422
+    assert bad.headers["content-type"] == "application/problem+json"
+    assert bad.json()["field"] == "requests[1].goal"
+    too_many = client.post("/v1/act/batch", json={"requests": [_body()] * 257})
+    assert too_many.status_code == 422 and too_many.json()["field"] == "requests"
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "field", "detail"),
+    [
+        (_body(env="nowhere"), 404, "env", "unknown environment 'nowhere'"),
+        (_body(goal="purple"), 422, "goal", "unknown goal 'purple'"),
+        (_body(observation=[0.0] * 5), 422, "observation", "expected 18 values"),
+        (_body(observation=["a"] * 18), 422, "observation[0]", "valid number"),
+        (_body(mode="greedy"), 422, "mode", "unknown mode"),
+        (_body(alias="canary"), 404, "goal", "under alias 'canary'"),
+        (_body(versions={"task": 42}), 404, "versions", "toy/task/red@42"),
+        (_body(others=[{"id": "a", "observation": _obs(1), "goal": "red"}] * 2), 422,
+         "others[1].id", "duplicate id"),
+        (_body(others=[{"id": f"x{i}", "observation": _obs(1), "goal": "red"} for i in range(17)]),
+         422, "others", "at most 16"),
+        (_body(others=[{"id": "a", "observation": _obs(1)}]), 422, "others[0]", "exactly one"),
+        (_body(others=[{"id": "a", "observation": _obs(1), "history": [_obs(1)]}]), 422,
+         "others[0].history", "last 3"),
+        (_body(others=[{"id": "a", "observation": _obs(1), "goal_probs": {"red": 0.7}}]), 422,
+         "others[0].goal_probs", "sum to 0.7"),
+        (_body(others=[{"id": "a", "observation": _obs(1),
+                        "goal_probs": {"red": -1.0, "blue": 2.0}}]), 422, "others[0].goal_probs", "≥ 0"),
+        (_body(unexpected=1), 422, "unexpected", "Extra inputs"),
+        ({"goal": "red", "observation": _obs(0)}, 422, "env", "Field required"),
+    ],
+)
+def test_bad_input_is_a_problem_naming_the_field(
+    client: TestClient, body: dict[str, Any], status: int, field: str, detail: str
+) -> None:
+    r = client.post("/v1/act", json=body)
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    problem = r.json()
+    assert problem["status"] == status and problem["field"] == field
+    assert detail in problem["detail"]
+    assert set(problem) == {"type", "title", "status", "detail", "field"}
+
+
+def test_nan_infinity_malformed_json_and_oversized_bodies(client: TestClient) -> None:
+    text = json.dumps(_body(others=[])).replace("0.", "NaN, 0.", 1)
+    nan_body = json.dumps({**_body(others=[]), "observation": [0.0] * 17}).replace("]", ", NaN]", 1)
+    r = client.post("/v1/act", content=nan_body, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["field"].startswith("observation")
+    inf_body = json.dumps({**_body(others=[]), "observation": [1e400] + [0.0] * 17})
+    r = client.post("/v1/act", content=inf_body, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["field"].startswith("observation")
+    r = client.post("/v1/act", content=text[:-7], headers={"content-type": "application/json"})
+    assert r.status_code == 400 and r.json()["title"] == "Malformed JSON"
+    big = b'{"env": "toy", "observation": [' + b"0.0," * 1_200_000 + b"0.0]}"
+    r = client.post("/v1/act", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and r.headers["content-type"] == "application/problem+json"
+
+    def chunks() -> Iterator[bytes]:
+        yield b'{"env": "toy", "observation": ['
+        for _ in range(1200):
+            yield b"0.0," * 1000
+        yield b"0.0]}"
+
+    r = client.post("/v1/act", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert client.post("/v1/act", json=_body()).status_code == 200  # still serving
+
+
+def test_health_readiness_metrics_and_docs(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").status_code == 200
+    client.post("/v1/act", json=_body())
+    client.post("/v1/act", json=_body(goal="purple"))
+    text = client.get("/metrics").text
+    assert 'coexist_requests_total{route="/v1/act",status="200"} 1.0' in text
+    assert 'coexist_requests_total{route="/v1/act",status="422"} 1.0' in text
+    assert "coexist_request_seconds_bucket" in text
+    assert "coexist_loaded_bytes" in text
+    spec = client.get("/openapi.json").json()
+    schema = spec["paths"]["/v1/act"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    assert schema == {"$ref": "#/components/schemas/ActRequestIn"}
+    assert "OtherAgentIn" in spec["components"]["schemas"]
+    assert client.get("/docs").status_code == 200
+    missing = client.get("/v1/nothing")
+    assert missing.status_code == 404 and missing.headers["content-type"] == "application/problem+json"
+    assert client.get("/v1/act").status_code == 405

@@ -1,0 +1,118 @@
+"""`coexist serve` as a real process on loopback: answers, follows alias moves, drains on SIGTERM."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from policy_store.store import PolicyStore
+from service.client import RestClient, ServiceCallError
+from service.schema import ActRequest, OtherAgent
+from tests.service.conftest import populate
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _obs(seed: int) -> list[float]:
+    return np.random.default_rng(seed).uniform(0, 1, 18).tolist()
+
+
+def _request(**changes: object) -> ActRequest:
+    base: dict[str, object] = dict(env="toy", goal="red", observation=_obs(0), sample=False,
+                                   others=(OtherAgent("a", _obs(1), goal="blue"),))
+    base.update(changes)
+    return ActRequest(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, PolicyStore]]:
+    url, root = f"sqlite:///{tmp_path / 's.sqlite'}", str(tmp_path / "art")
+    store = PolicyStore.open(url, root, check_schema=False)
+    store.upgrade()
+    populate(store)
+    port = free_port()
+    env = {**os.environ, "COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root,
+           "COEXIST_RELOAD_INTERVAL_S": "0.2", "COEXIST_MAX_BATCH": "4000",
+           "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port), "--grpc-port", "0",
+         "--grace", "5", "--log-level", "warning"], env=env, cwd=REPO,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+        try:
+            if httpx.get(f"{base}/readyz").status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        assert time.monotonic() < deadline, "the server did not become ready"
+        time.sleep(0.1)
+    try:
+        yield proc, base, store
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+        store.close()
+
+
+def test_serves_follows_an_alias_and_drains_on_sigterm(
+    served: tuple[subprocess.Popen[bytes], str, PolicyStore]
+) -> None:
+    proc, base, store = served
+    with RestClient(base) as client:
+        first = client.act_request(_request())
+        assert first.versions["task"] == "toy/task/red@1"
+        assert sum(first.probs) == pytest.approx(1.0)
+        with pytest.raises(ServiceCallError) as err:
+            client.act_request(_request(goal="mauve"))
+        assert err.value.status == 422 and err.value.field == "goal"
+
+        store.set_alias("toy/task/red", "production", 2, actor="op")
+        moved = time.monotonic()
+        while client.act_request(_request()).versions["task"] != "toy/task/red@2":
+            assert time.monotonic() - moved < 2.0, "the alias move was not served within 2 s"
+            time.sleep(0.02)
+
+        # A long batch is in flight when SIGTERM arrives: it completes; the process exits 0.
+        result: dict[str, object] = {}
+
+        def long_batch() -> None:
+            try:
+                result["answers"] = client.act_batch([_request(seed=i, sample=True)
+                                                      for i in range(3000)])
+            except Exception as exc:  # noqa: BLE001 - recorded and asserted below
+                result["error"] = exc
+            result["done"] = time.monotonic()
+
+        worker = threading.Thread(target=long_batch)
+        worker.start()
+        time.sleep(0.3)
+        signalled = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        worker.join(timeout=30)
+        assert "error" not in result, result.get("error")
+        assert len(result["answers"]) == 3000  # type: ignore[arg-type]
+        assert result["done"] > signalled  # it really was in flight when the signal came
+    assert proc.wait(timeout=30) == 0
+    with pytest.raises(httpx.TransportError):
+        httpx.get(f"{base}/healthz", timeout=1)
