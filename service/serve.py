@@ -8,8 +8,8 @@ sends new requests elsewhere, no new connections are accepted, requests in fligh
 from __future__ import annotations
 
 import asyncio
-import importlib
 import contextlib
+import importlib
 import logging
 import signal
 from collections.abc import Iterator

@@ -188,7 +188,7 @@ def test_hot_reload_under_load_fails_no_request_and_lands_within_two_seconds(
         while not stop.is_set():
             try:
                 seen.add(engine.act(_request()).versions["task"])
-            except BaseException as exc:  # noqa: BLE001 - any failure counts
+            except BaseException as exc:
                 failures.append(exc)
 
     workers = [threading.Thread(target=hammer) for _ in range(3)]

@@ -100,7 +100,7 @@ def test_serves_follows_an_alias_and_drains_on_sigterm(
             try:
                 result["answers"] = client.act_batch([_request(seed=i, sample=True)
                                                       for i in range(3000)])
-            except Exception as exc:  # noqa: BLE001 - recorded and asserted below
+            except Exception as exc:
                 result["error"] = exc
             result["done"] = time.monotonic()
 
