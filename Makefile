@@ -31,8 +31,16 @@ lint: install
 	$(BIN)/ruff check policy_store service trainer tests benchmarks
 	$(BIN)/mypy
 
+# Generated gRPC code is committed; this regenerates it byte for byte (tests/service/test_grpc.py
+# checks). protoc writes `from coexist.v1 import ...`; the sed makes that a package import.
+PROTO_OUT ?= service/grpc/_generated
 proto: install
-	@echo "no protos yet"
+	mkdir -p $(PROTO_OUT)/coexist/v1
+	$(BIN)/python -m grpc_tools.protoc -Iproto --python_out=$(PROTO_OUT) --grpc_python_out=$(PROTO_OUT) \
+		--pyi_out=$(PROTO_OUT) proto/coexist/v1/inference.proto
+	sed -i 's/^from coexist\.v1 import/from service.grpc._generated.coexist.v1 import/' \
+		$(PROTO_OUT)/coexist/v1/inference_pb2_grpc.py
+	touch $(PROTO_OUT)/__init__.py $(PROTO_OUT)/coexist/__init__.py $(PROTO_OUT)/coexist/v1/__init__.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

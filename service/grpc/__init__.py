@@ -1,0 +1,1 @@
+"""The gRPC adapter (``coexist.v1.Inference`` on grpc.aio) and its synchronous Python client."""
