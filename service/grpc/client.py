@@ -1,23 +1,25 @@
 """A synchronous client of ``coexist.v1.Inference``: the engine's request and response types.
 
-``GrpcClient(target).act(ActRequest(...))`` returns a :class:`service.schema.ActResponse`, as
-the engine does; a failed call raises :class:`GrpcCallError` with the status code, the message
-(the same text REST gives) and the field it names. ``stream(...)`` runs one episode over
-``ActStream``: each ``step`` sends the current observations only, the server keeps the others'
-histories.
+``GrpcClient(target)`` has :class:`service.client.RestClient`'s calls — ``act(env, goal,
+observation, others, **options)``, ``act_request(ActRequest)``, ``act_batch`` — returning
+:class:`service.schema.ActResponse`; a failed call raises :class:`GrpcCallError` (a
+``ServiceCallError``) with the status code, the message (the same text REST gives) and the field
+it names. ``stream(...)`` runs one episode over ``ActStream``: each ``step`` sends the current
+observations only, the server keeps the others' histories.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import grpc
 import numpy as np
 
+from service.client import ServiceCallError
 from service.grpc._generated.coexist.v1 import inference_pb2 as pb
 from service.grpc._generated.coexist.v1 import inference_pb2_grpc as pb_grpc
 from service.schema import ActRequest, ActResponse, ArrayLike, OtherAgent, OtherResult
@@ -25,12 +27,16 @@ from service.schema import ActRequest, ActResponse, ArrayLike, OtherAgent, Other
 _PIN_KEYS = ("task", "interaction", "goal_inference")
 
 
-class GrpcCallError(Exception):
-    """A call the server (or this client, for what the wire cannot carry) refused."""
+class GrpcCallError(ServiceCallError):
+    """A call the server (or this client, for what the wire cannot carry) refused.
+
+    ``status`` is the code's name (as :class:`service.client.ServiceCallError` has it for both
+    protocols), ``code`` the ``grpc.StatusCode`` itself.
+    """
 
     def __init__(self, code: grpc.StatusCode, message: str, field: str | None = None) -> None:
-        super().__init__(f"{code.name}: {message}")
-        self.code, self.message, self.field = code, message, field
+        super().__init__(code.name, message, field)
+        self.code = code
 
     @classmethod
     def from_rpc(cls, err: grpc.RpcError) -> GrpcCallError:
@@ -251,8 +257,13 @@ class GrpcClient:
         self._stub = pb_grpc.InferenceStub(self.channel)
         self.timeout = timeout
 
-    def act(self, request: ActRequest) -> ActResponse:
-        """One control step."""
+    def act(self, env: str, goal: str, observation: ArrayLike, others: Iterable[OtherAgent] = (),
+            **options: Any) -> ActResponse:
+        """One step: ``options`` are the request's other fields (mode, sample, seed, alias, ...)."""
+        return self.act_request(ActRequest(env, goal, observation, tuple(others), **options))
+
+    def act_request(self, request: ActRequest) -> ActResponse:
+        """One step, as an ActRequest."""
         try:
             return decode_response(self._stub.Act(encode_request(request), timeout=self.timeout))
         except grpc.RpcError as err:

@@ -22,6 +22,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
     ProtoReflectionDescriptorDatabase,
 )
 
+from service.client import ServiceCallError
 from service.engine import Engine
 from service.errors import ServiceError
 from service.grpc import server as grpc_server
@@ -109,9 +110,12 @@ def assert_same(got: ActResponse, want: ActResponse) -> None:
 ])
 def test_act_equals_the_engine(engine: Engine, client: GrpcClient, changes: dict[str, Any]) -> None:
     req = _request(**changes)
-    got = client.act(req)
+    got = client.act_request(req)
     assert_same(got, engine.act(req))
     assert sum(got.probs) == pytest.approx(1.0)
+    assert_same(client.act(req.env, req.goal, req.observation, req.others, mode=req.mode,
+                           sample=req.sample, seed=req.seed, versions=req.versions,
+                           explain=req.explain), got)
 
 
 def test_act_batch_answers_in_order_and_names_a_bad_item(engine: Engine, client: GrpcClient) -> None:
@@ -144,8 +148,9 @@ def test_bad_requests_give_the_engines_code_message_and_field(
     with pytest.raises(ServiceError) as want:
         engine.act(req)
     with pytest.raises(GrpcCallError) as got:
-        client.act(req)
+        client.act_request(req)
     assert got.value.code is getattr(grpc.StatusCode, want.value.grpc_code)
+    assert isinstance(got.value, ServiceCallError) and got.value.status == want.value.grpc_code
     assert got.value.message == want.value.message
     assert got.value.field == want.value.field
 
@@ -163,14 +168,14 @@ def test_malformed_bytes_are_invalid_argument_and_the_server_keeps_serving(
     with pytest.raises(grpc.RpcError) as err:
         list(raw_stream(iter([b"\xff" * 8]), timeout=5))
     assert err.value.code() is grpc.StatusCode.INVALID_ARGUMENT  # type: ignore[attr-defined]
-    assert client.act(_request()).probs
+    assert client.act_request(_request()).probs
 
 
 def test_a_message_over_the_limit_is_resource_exhausted(client: GrpcClient) -> None:
     with pytest.raises(GrpcCallError) as err:
-        client.act(_request(observation=[0.5] * (MAX_MESSAGE // 4 + 1)))
+        client.act_request(_request(observation=[0.5] * (MAX_MESSAGE // 4 + 1)))
     assert err.value.code is grpc.StatusCode.RESOURCE_EXHAUSTED
-    assert client.act(_request()).probs
+    assert client.act_request(_request()).probs
 
 
 # -- streams ----------------------------------------------------------------------------------
@@ -302,7 +307,7 @@ def test_stop_reports_not_serving_then_drains_the_call_in_flight(engine: Engine)
             assert next(watch).status == health_pb2.HealthCheckResponse.SERVING
 
             result: dict[str, Any] = {}
-            call = threading.Thread(target=lambda: result.update(answer=client.act(_request())))
+            call = threading.Thread(target=lambda: result.update(answer=client.act_request(_request())))
             call.start()
             assert slow.started.wait(5)
             stopper = threading.Thread(target=srv.stop, args=(5.0,))
@@ -315,7 +320,7 @@ def test_stop_reports_not_serving_then_drains_the_call_in_flight(engine: Engine)
             assert_same(result["answer"], engine.act(_request()))
             assert time.monotonic() - t0 < 4.0  # it drained, it did not wait out the grace
             with pytest.raises(GrpcCallError) as err:
-                client.act(_request())
+                client.act_request(_request())
             assert err.value.code is grpc.StatusCode.UNAVAILABLE
     finally:
         srv.close()
