@@ -48,19 +48,20 @@ class Blend:
 
 
 def normalized_entropy(logp: np.ndarray) -> np.ndarray:
-    """H(π) / log|A| over the last axis, in [0, 1]."""
-    p = np.exp(logp)
-    h = -np.sum(np.where(p > 0, p * logp, 0.0), axis=-1)
+    """H(π) / log|A| over the last axis, in [0, 1]. ``logp`` must be finite (see the module doc)."""
+    h = -np.einsum("...a,...a->...", np.exp(logp), logp)
     return np.clip(h / np.log(logp.shape[-1]), 0.0, 1.0)
 
 
 def js_distance(logp: np.ndarray, logq: np.ndarray) -> np.ndarray:
-    """Jensen–Shannon distance (base 2, in [0, 1]) over the last axis, broadcasting."""
+    """Jensen–Shannon distance (base 2, in [0, 1]) over the last axis, broadcasting.
+
+    Log-probabilities must be finite: they come from a log-softmax of finite logits, or from
+    probabilities clamped at PROB_FLOOR, so no 0·log 0 terms need masking.
+    """
     p, q = np.exp(logp), np.exp(logq)
     logm = np.logaddexp(logp, logq) - _LN2
-    kl_pm = np.sum(np.where(p > 0, p * (logp - logm), 0.0), axis=-1)
-    kl_qm = np.sum(np.where(q > 0, q * (logq - logm), 0.0), axis=-1)
-    divergence = 0.5 * (kl_pm + kl_qm) / _LN2
+    divergence = 0.5 * ((p * (logp - logm)).sum(axis=-1) + (q * (logq - logm)).sum(axis=-1)) / _LN2
     return np.sqrt(np.clip(divergence, 0.0, 1.0))
 
 
@@ -105,9 +106,8 @@ def blend_log_batch(
     active = total > 0
     w_hat = np.divide(u, total[:, None, None], out=np.zeros_like(u), where=active[:, None, None])
     w_t = np.where(active, w_t, 1.0)
-    # Σ ŵ log π_{i,g}: a zero weight must not let a -inf log-probability through (0·-inf = nan).
-    weighted = np.where(w_hat[..., None] > 0, w_hat[..., None] * interaction_logp, 0.0)
-    mixed = w_t[:, None] * task_logp + (1.0 - w_t)[:, None] * weighted.sum(axis=(1, 2))
+    weighted = np.einsum("bng,bnga->ba", w_hat, interaction_logp)  # Σ_{i,g} ŵ_{i,g} log π_{i,g}
+    mixed = w_t[:, None] * task_logp + (1.0 - w_t)[:, None] * weighted
     probs = np.exp(log_softmax(mixed))
     return Blend(probs, w_t, w_hat)
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import random
 import threading
 import time
 from collections import OrderedDict
@@ -33,7 +34,7 @@ import torch
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
 from policy_store.store import LoadedPolicy, PolicyStore
-from service.blending import Mode, blend_log, log_softmax
+from service.blending import Mode, blend_log
 from service.config import ServiceSettings
 from service.errors import (
     InvalidRequestError,
@@ -126,7 +127,7 @@ class Engine:
         self._envs: dict[str, Environment] = {}
         self._aliases: dict[tuple[str, str], Any] = {}
         self._resolve_lock = threading.Lock()
-        self._rng = np.random.default_rng()
+        self._rng = random.Random()
         self._stop = threading.Event()
         self._poller: threading.Thread | None = None
         self.on_reload: Callable[[str, str, Any, Any], None] | None = None
@@ -209,8 +210,8 @@ class Engine:
 
         task_ref = self._ref(PolicyId(env.name, PolicyKind.TASK, req.goal), alias, pins.get("task"),
                              "versions.task" if "task" in pins else "goal")
-        task_logp = log_softmax(self._single(task_ref, "policy").forward_shared(
-            torch.from_numpy(obs[None]))[0, 0].double().numpy())
+        task_logp = _log_probs(self._single(task_ref, "policy").forward_shared(
+            torch.from_numpy(obs[None]))[0, 0])
         versions: dict[str, Any] = {"task": task_ref}
 
         goal_probs, gi_ref = self._goal_probs(env, others, alias, pins)
@@ -228,7 +229,7 @@ class Engine:
                                       f"others[{i}].observation") for i, o in enumerate(others)])
             assert iset.stack is not None
             logits = iset.stack.forward_shared(torch.from_numpy(views))  # (Gc, n, A)
-            inter_logp = log_softmax(logits.double().numpy().transpose(1, 0, 2))
+            inter_logp = _log_probs(logits.transpose(0, 1).contiguous())
         else:
             for i, o in enumerate(others):
                 _vector(o.observation, env.observation_shapes["interaction"],
@@ -271,10 +272,10 @@ class Engine:
             return int(np.argmax(probs))
         if seed is not None and (isinstance(seed, bool) or not 0 <= seed < 2**63):
             raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
-        rng = np.random.default_rng(seed) if seed is not None else self._rng
+        # random.Random seeds in ~2 µs where a numpy Generator takes ~50 µs; one draw is all we need.
+        draw = random.Random(seed).random() if seed is not None else self._rng.random()
         cdf = np.cumsum(probs)
-        return int(min(np.searchsorted(cdf, rng.random() * cdf[-1], side="right"),
-                       len(probs) - 1))
+        return int(min(np.searchsorted(cdf, draw * cdf[-1], side="right"), len(probs) - 1))
 
     # -- goals of the others -----------------------------------------------------------------
 
@@ -308,7 +309,7 @@ class Engine:
                                "versions.goal_inference" if "goal_inference" in pins else "alias")
             gi = self._single(gi_ref, "goal")
             batch = torch.from_numpy(np.stack([h for _, h in histories]))
-            probs = np.exp(log_softmax(gi.forward_shared(batch)[0].double().numpy()))
+            probs = np.exp(_log_probs(gi.forward_shared(batch)[0]))
             for (i, _), p in zip(histories, probs, strict=True):
                 out[i] = p
         return out, gi_ref
@@ -466,6 +467,11 @@ class Engine:
     def _note_store_error(self, exc: Exception) -> None:
         if isinstance(exc, store_errors.StoreUnavailableError):
             self.stats.store_reachable = False
+
+
+def _log_probs(logits: torch.Tensor) -> np.ndarray:
+    """log-softmax in torch (one op, float32 logits) widened to float64 for the blending math."""
+    return torch.log_softmax(logits.double(), dim=-1).numpy()
 
 
 def json_key(obj: Any) -> str:
