@@ -57,7 +57,8 @@ def case_request(env_name: str, others: int, *, history: bool, seed: int = 0, as
 
     def arr(size: int) -> Any:
         x = rng.uniform(0, 1, size).astype(np.float32)
-        return x.tolist() if as_lists else x
+        # As lists: three decimals, as a client would send them (grid layers are mostly 0/1).
+        return np.round(x.astype(np.float64), 3).tolist() if as_lists else x
 
     def obs(view: str) -> Any:
         return arr(int(np.prod(shapes[view])))
