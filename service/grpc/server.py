@@ -5,8 +5,10 @@ engine, encode the answer. Every check and every error message is the engine's; 
 :class:`~service.errors.ServiceError` becomes the status its ``grpc_code`` names, with the same
 message REST gives and the field in the trailing metadata ``field``.
 
-The engine runs on a small thread pool, not on the event loop, so that health checks, new
-connections and a graceful stop stay responsive while a step is being computed.
+A step (``Act``, a stream message) runs on the event loop, as REST's routes do: it takes about a
+millisecond, and handing it to a thread measured 0.1-0.4 ms more per call on this machine
+(``benchmarks/bench_grpc.py``). A batch, up to ``max_batch`` steps, runs on a small thread pool
+so that the loop (shared with REST under ``coexist serve``) keeps answering meanwhile.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from service.schema import ActRequest, ActResponse, OtherAgent
 
 log = logging.getLogger("coexist.grpc")
 SERVICE_NAME = "coexist.v1.Inference"
-_COMPUTE_THREADS = 2  # the machine's cores; torch runs one intra-op thread per call
+_BATCH_THREADS = 2  # batches at once off the loop; torch runs one intra-op thread per call
 
 
 # -- wire → engine ---------------------------------------------------------------------------
@@ -217,20 +219,18 @@ async def _abort(context: grpc.aio.ServicerContext, exc: ServiceError) -> None:
 
 
 class InferenceServicer:
-    """``coexist.v1.Inference``: each method parses, calls the engine off the loop, encodes."""
+    """``coexist.v1.Inference``: each method parses, calls the engine, encodes."""
 
     def __init__(self, engine: Engine, executor: ThreadPoolExecutor) -> None:
         self.engine, self._executor = engine, executor
 
-    async def _run(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
 
     async def Act(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         """One control step."""
         if isinstance(request, _Malformed):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.error)
         try:
-            return await self._run(_act, self.engine, request)
+            return _act(self.engine, request)
         except ServiceError as exc:
             await _abort(context, exc)
 
@@ -239,7 +239,8 @@ class InferenceServicer:
         if isinstance(request, _Malformed):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.error)
         try:
-            return await self._run(_act_batch, self.engine, request)
+            loop = asyncio.get_running_loop()
+            return await loop.run_in_executor(self._executor, _act_batch, self.engine, request)
         except ServiceError as exc:
             await _abort(context, exc)
 
@@ -255,8 +256,8 @@ class InferenceServicer:
                 await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"steps[{step}]: {msg.error}")
             try:
                 if episode is None:
-                    episode = await self._run(_Episode.start, self.engine, msg)
-                answer = await self._run(_stream_step, self.engine, episode, msg)
+                    episode = _Episode.start(self.engine, msg)
+                answer = _stream_step(self.engine, episode, msg)
             except ServiceError as exc:
                 where = f"steps[{step}]" + (f".{exc.field}" if exc.field else "")
                 await _abort(context, type(exc)(f"steps[{step}]: {exc.message}", where))
@@ -314,7 +315,7 @@ async def create_server(engine: Engine, host: str, port: int, *, max_message_byt
     ``max_message_bytes`` is refused with RESOURCE_EXHAUSTED.
     """
     server = grpc.aio.server(options=[("grpc.max_receive_message_length", max_message_bytes)])
-    executor = ThreadPoolExecutor(_COMPUTE_THREADS, thread_name_prefix="coexist-grpc")
+    executor = ThreadPoolExecutor(_BATCH_THREADS, thread_name_prefix="coexist-grpc")
     handlers = _handlers(InferenceServicer(engine, executor))
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     server.add_registered_method_handlers(SERVICE_NAME, handlers)

@@ -280,15 +280,15 @@ def test_reflection_lists_the_services(client: GrpcClient) -> None:
 
 
 class SlowEngine:
-    """The engine, with each step taking ``delay`` seconds; ``started`` is set when one begins."""
+    """The engine, with each batch taking ``delay`` seconds; ``started`` is set when one begins."""
 
     def __init__(self, engine: Engine, delay: float) -> None:
         self.engine, self.delay, self.started = engine, delay, threading.Event()
 
-    def act(self, request: ActRequest) -> ActResponse:
+    def act_batch(self, requests: Sequence[ActRequest]) -> list[ActResponse]:
         self.started.set()
         time.sleep(self.delay)
-        return self.engine.act(request)
+        return self.engine.act_batch(requests)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.engine, name)
@@ -307,9 +307,11 @@ def test_stop_reports_not_serving_then_drains_the_call_in_flight(engine: Engine)
             assert next(watch).status == health_pb2.HealthCheckResponse.SERVING
 
             result: dict[str, Any] = {}
-            call = threading.Thread(target=lambda: result.update(answer=client.act_request(_request())))
+            call = threading.Thread(target=lambda: result.update(answer=client.act_batch([_request()])))
             call.start()
             assert slow.started.wait(5)
+            check = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=0.3)
+            assert check.status == health_pb2.HealthCheckResponse.SERVING  # a batch does not block the loop
             stopper = threading.Thread(target=srv.stop, args=(5.0,))
             t0 = time.monotonic()
             stopper.start()
@@ -317,7 +319,7 @@ def test_stop_reports_not_serving_then_drains_the_call_in_flight(engine: Engine)
             watch.cancel()
             call.join(5)
             stopper.join(10)
-            assert_same(result["answer"], engine.act(_request()))
+            assert_same(result["answer"][0], engine.act(_request()))
             assert time.monotonic() - t0 < 4.0  # it drained, it did not wait out the grace
             with pytest.raises(GrpcCallError) as err:
                 client.act_request(_request())
