@@ -81,3 +81,37 @@ class CoexistEnvMixin:
         At the first steps of an episode the oldest entries repeat the first observation.
         """
         raise NotImplementedError
+
+
+def construct(cls: type, env_name: str, options: dict[str, Any]) -> Any:
+    """``cls(**options)`` after checking the option names against its keyword parameters."""
+    import inspect
+
+    known = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]  # type: ignore[misc]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(
+            f"unknown {env_name} option(s) {', '.join(map(repr, unknown))}; known: {', '.join(known)}"
+        )
+    return cls(**options)
+
+
+def check_int_option(name: str, value: Any, lo: int, hi: int) -> None:
+    """An integer option in [lo, hi] (booleans refused), or a ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
+        raise ValueError(f"option {name!r} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def check_number_option(name: str, value: Any, lo: float, *, strict: bool = False) -> None:
+    """A finite number ≥ lo (> lo when ``strict``), or a ValueError naming it."""
+    import math
+
+    ok = (
+        not isinstance(value, bool)
+        and isinstance(value, int | float | np.number)
+        and math.isfinite(float(value))
+        and (float(value) > lo if strict else float(value) >= lo)
+    )
+    if not ok:
+        bound = f"> {lo}" if strict else f">= {lo}"
+        raise ValueError(f"option {name!r} must be a finite number {bound}, got {value!r}")

@@ -18,8 +18,6 @@ reward — the food the *other* agents load — is in ``info[agent]["food_others
 
 from __future__ import annotations
 
-import inspect
-import math
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -30,7 +28,14 @@ from lbforaging.foraging.environment import ForagingEnv as _LbfEnv
 from numpy.typing import ArrayLike
 from pettingzoo import ParallelEnv
 
-from trainer.envs.base import GI_HISTORY, CoexistEnvMixin, EnvSpec
+from trainer.envs.base import (
+    GI_HISTORY,
+    CoexistEnvMixin,
+    EnvSpec,
+    check_int_option,
+    check_number_option,
+    construct,
+)
 
 GOALS: tuple[str, ...] = ("collect_food",)
 
@@ -49,13 +54,8 @@ _AGENT_LETTERS = "ABCDE"
 
 def env(**options: Any) -> ForagingEnv:
     """Build the foraging environment; unknown option names are a ``ValueError``."""
-    known = [p for p in inspect.signature(ForagingEnv.__init__).parameters if p != "self"]
-    unknown = sorted(set(options) - set(known))
-    if unknown:
-        raise ValueError(
-            f"unknown foraging option(s) {', '.join(map(repr, unknown))}; known: {', '.join(known)}"
-        )
-    return ForagingEnv(**options)
+    result: ForagingEnv = construct(ForagingEnv, "foraging", options)
+    return result
 
 
 class ForagingEnv(ParallelEnv, CoexistEnvMixin):
@@ -90,18 +90,18 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         cell_pixels: int = 40,
     ) -> None:
         """Options and defaults as documented in ``docs/env-foraging.md``."""
-        _check_int("n_agents", n_agents, 1, MAX_AGENTS)
-        _check_int("max_steps", max_steps, 1, 10**9)
+        check_int_option("n_agents", n_agents, 1, MAX_AGENTS)
+        check_int_option("max_steps", max_steps, 1, 10**9)
         # lbforaging spawns food away from the border, so smaller fields leave no room.
-        _check_int("field_size", field_size, 5, 32)
-        _check_int("food_count", food_count, 1, 32)
-        _check_int("min_food_level", min_food_level, 1, 99)
-        _check_int("max_food_level", max_food_level, min_food_level, 99)
-        _check_int("min_player_level", min_player_level, 1, 99)
-        _check_int("max_player_level", max_player_level, min_player_level, 99)
-        _check_int("cell_pixels", cell_pixels, 8, 256)
-        _check_number("step_penalty", step_penalty)
-        _check_number("load_penalty", load_penalty)
+        check_int_option("field_size", field_size, 5, 32)
+        check_int_option("food_count", food_count, 1, 32)
+        check_int_option("min_food_level", min_food_level, 1, 99)
+        check_int_option("max_food_level", max_food_level, min_food_level, 99)
+        check_int_option("min_player_level", min_player_level, 1, 99)
+        check_int_option("max_player_level", max_player_level, min_player_level, 99)
+        check_int_option("cell_pixels", cell_pixels, 8, 256)
+        _check_nonneg("step_penalty", step_penalty)
+        _check_nonneg("load_penalty", load_penalty)
         for name, flag in (
             ("force_coop", force_coop),
             ("normalize_reward", normalize_reward),
@@ -512,17 +512,5 @@ def _action_value(agent: str, action: Any, count: int) -> int:
     return int(action)
 
 
-def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
-        raise ValueError(f"option {name!r} must be an integer in [{lo}, {hi}], got {value!r}")
-
-
-def _check_number(name: str, value: Any) -> None:
-    ok = (
-        not isinstance(value, bool)
-        and isinstance(value, int | float | np.number)
-        and math.isfinite(float(value))
-        and float(value) >= 0.0
-    )
-    if not ok:
-        raise ValueError(f"option {name!r} must be a finite number >= 0, got {value!r}")
+def _check_nonneg(name: str, value: Any) -> None:
+    check_number_option(name, value, 0.0)

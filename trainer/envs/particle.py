@@ -14,8 +14,6 @@ agent ``i`` by moving into its preferred area. The full reference: ``docs/env-pa
 
 from __future__ import annotations
 
-import inspect
-import math
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -25,7 +23,14 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike
 from pettingzoo import ParallelEnv
 
-from trainer.envs.base import GI_HISTORY, CoexistEnvMixin, EnvSpec
+from trainer.envs.base import (
+    GI_HISTORY,
+    CoexistEnvMixin,
+    EnvSpec,
+    check_int_option,
+    check_number_option,
+    construct,
+)
 
 RASTER = 5
 COLUMNS = "abcde"
@@ -91,13 +96,8 @@ def rectangle_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np
 
 def env(**options: Any) -> ParticleEnv:
     """Build the particle environment; unknown option names are a ``ValueError``."""
-    known = [p for p in inspect.signature(ParticleEnv.__init__).parameters if p != "self"]
-    unknown = sorted(set(options) - set(known))
-    if unknown:
-        raise ValueError(
-            f"unknown particle option(s) {', '.join(map(repr, unknown))}; known: {', '.join(known)}"
-        )
-    return ParticleEnv(**options)
+    result: ParticleEnv = construct(ParticleEnv, "particle", options)
+    return result
 
 
 class ParticleEnv(ParallelEnv, CoexistEnvMixin):
@@ -128,19 +128,19 @@ class ParticleEnv(ParallelEnv, CoexistEnvMixin):
         render_size: int = 320,
     ) -> None:
         """Options and defaults as documented in ``docs/env-particle.md``."""
-        _check_int("n_agents", n_agents, 1, MAX_AGENTS)
-        _check_int("max_steps", max_steps, 1, 10**9)
-        _check_int("grid_size", grid_size, 2, 256)
-        _check_int("render_size", render_size, 16, 4096)
-        _check_number("preferred_area_weight", preferred_area_weight, 0.0)
-        _check_number("accel", accel, 0.0)
-        _check_number("dt", dt, 0.0, strict=True)
-        _check_number("velocity_horizon", velocity_horizon, 0.0)
-        _check_number("damping", damping, 0.0)
+        check_int_option("n_agents", n_agents, 1, MAX_AGENTS)
+        check_int_option("max_steps", max_steps, 1, 10**9)
+        check_int_option("grid_size", grid_size, 2, 256)
+        check_int_option("render_size", render_size, 16, 4096)
+        check_number_option("preferred_area_weight", preferred_area_weight, 0.0)
+        check_number_option("accel", accel, 0.0)
+        check_number_option("dt", dt, 0.0, strict=True)
+        check_number_option("velocity_horizon", velocity_horizon, 0.0)
+        check_number_option("damping", damping, 0.0)
         if damping > 1.0:
             raise ValueError(f"option 'damping' must lie in [0, 1], got {damping!r}")
         if max_speed is not None:
-            _check_number("max_speed", max_speed, 0.0, strict=True)
+            check_number_option("max_speed", max_speed, 0.0, strict=True)
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(
                 f"unknown render_mode {render_mode!r}; supported: {', '.join(RENDER_MODES)} or None"
@@ -531,18 +531,5 @@ def _action_value(agent: str, action: Any, count: int) -> int:
     return int(action)
 
 
-def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not lo <= value <= hi:
-        raise ValueError(f"option {name!r} must be an integer in [{lo}, {hi}], got {value!r}")
 
 
-def _check_number(name: str, value: Any, lo: float, *, strict: bool = False) -> None:
-    ok = (
-        not isinstance(value, bool)
-        and isinstance(value, int | float | np.number)
-        and math.isfinite(float(value))
-        and (float(value) > lo if strict else float(value) >= lo)
-    )
-    if not ok:
-        bound = f"> {lo}" if strict else f">= {lo}"
-        raise ValueError(f"option {name!r} must be a finite number {bound}, got {value!r}")
