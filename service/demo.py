@@ -3,7 +3,8 @@
 It drives the real `coexist` commands in process and prints each one as an operator would type
 it: migrate a fresh store, register the built-in environments, register policies (random
 weights stand in until the trainer lands), promote one with a compare-and-set, deprecate one,
-catch a tampered artifact with `verify`, and read the audit trail.
+catch a tampered artifact with `verify`, read the audit trail; then it starts `coexist serve`
+and steps a short cooking episode through `/v1/act`, printing the blending weights.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import shlex
 import shutil
 import sys
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -55,6 +57,77 @@ def _write_policy(kind: str, env: dict[str, object], seed: int) -> list[str]:
     spec_path = ROOT / f"{kind}.spec.json"
     spec_path.write_text(json.dumps(spec, indent=2))
     return ["--weights", str(weights), "--spec", str(spec_path)]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _serve_and_call(cooking: dict[str, Any]) -> None:
+    """Register what one blended step needs, start `coexist serve`, and step an episode through it."""
+    import signal
+    import subprocess
+    import time
+
+    import httpx
+
+    from policy_store.store import PolicyStore
+    from service.client import RestClient
+    from service.schema import OtherAgent
+    from trainer import envs
+
+    right_goals = ["bread_tomato", "bread_carrot", "bread_banana", "bread_pepper"]
+    print("\n# the service: a task policy for the robot (left room), interaction policies for the four "
+          "right-room recipes and a goal-inference model — random weights, registered in one go")
+    store = PolicyStore.open()
+    for kind, goal, seed in ([("task", "cucumber_onion", 11), ("goal_inference", "", 12)]
+                             + [("interaction", g, 20 + i) for i, g in enumerate(right_goals)]):
+        args = _write_policy(kind, cooking, seed)
+        spec = json.loads(Path(args[3]).read_text())
+        store.register("cooking", kind, goal, Path(args[1]).read_bytes(), spec, actor="demo-operator",
+                       aliases=["production"])
+    store.close()
+    port = _free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port), "--grpc-port",
+         str(_free_port()), "--log-level", "warning"], env=dict(os.environ))
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise SystemExit("demo: the service did not start")
+            time.sleep(0.2)
+        env = envs.make("cooking", n_agents=2, goals=["cucumber_onion", "bread_carrot"],
+                        scenario="interaction")
+        env.reset(seed=3)
+        print(f"\n$ curl -X POST {base}/v1/act   # 6 steps of a cooking episode, the robot blending")
+        print("step  action  task_weight  human's goal probs (top)     blend weight of that goal")
+        with RestClient(base) as client:
+            for step in range(6):
+                answer = client.act(
+                    "cooking", "cucumber_onion", env.task_observation("agent_0"),
+                    others=[OtherAgent("human", env.interaction_observation("agent_0", "agent_1"),
+                                       history=list(env.goal_inference_observation("agent_1")))],
+                    seed=step)
+                probs = answer.others[0].goal_probs
+                top = max(probs, key=probs.__getitem__)
+                print(f"{step:>4}  {answer.action:>6}  {answer.task_weight:>11.3f}  "
+                      f"{top:>16} {probs[top]:.2f}          {answer.others[0].weights.get(top, 0.0):.3f}")
+                env.step({"agent_0": answer.action, "agent_1": int(env.action_space("agent_1").sample())})
+        print(f"\nAPI docs were at {base}/docs; `coexist serve` runs it again (see docs/service.md).")
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=30)
 
 
 def main() -> None:
@@ -111,6 +184,7 @@ def main() -> None:
     print("\n# flipping one byte of cooking/task/tomato_lettuce@2's artifact behind the store's back")
     _run("store", "verify", expect_fail=True)
     _run("store", "audit")
+    _serve_and_call(cooking)
     print(f"\nThe store is in {ROOT}; point COEXIST_DATABASE_URL at it to explore:\n"
           f"  export COEXIST_DATABASE_URL={os.environ['COEXIST_DATABASE_URL']} "
           f"COEXIST_ARTIFACT_ROOT={os.environ['COEXIST_ARTIFACT_ROOT']}\n"
