@@ -23,7 +23,9 @@ def test_demo_runs_and_leaves_an_inspectable_store(
     out = capsys.readouterr().out
     assert "registered cooking/task/tomato_lettuce@2" in out
     assert "checked 3 versions: 1 problem(s)" in out
-    steps = [line.split() for line in out.splitlines() if line[:4].strip().isdigit()]
+    lines = out.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("step  action"))
+    steps = [line.split() for line in lines[header + 1 : header + 7]]
     assert [int(s[0]) for s in steps] == list(range(6))  # six blended steps came back
     assert all(0.0 <= float(s[2]) <= 1.0 for s in steps)
     store = PolicyStore.open(f"sqlite:///{tmp_path / 'demo' / 'store.sqlite'}",
