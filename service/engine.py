@@ -198,7 +198,7 @@ class Engine:
         if req.goal not in goals:
             raise InvalidRequestError(
                 f"unknown goal {req.goal!r} for {env.name}; known: {', '.join(goals)}", "goal")
-        obs = _vector(req.observation, env.observation_shapes["task"], "observation")
+        obs = check_vector(req.observation, env.observation_shapes["task"], "observation")
         others = list(req.others)
         if len(others) > self.settings.max_others:
             raise InvalidRequestError(
@@ -225,14 +225,14 @@ class Engine:
             iset = self._interaction_set(env, alias, pins)
             versions["interaction"] = iset.refs
             skipped, covered = iset.skipped, iset.goal_index
-            views = np.stack([_vector(o.observation, env.observation_shapes["interaction"],
+            views = np.stack([check_vector(o.observation, env.observation_shapes["interaction"],
                                       f"others[{i}].observation") for i, o in enumerate(others)])
             assert iset.stack is not None
             logits = iset.stack.forward_shared(torch.from_numpy(views))  # (Gc, n, A)
             inter_logp = _log_probs(logits.transpose(0, 1).contiguous())
         else:
             for i, o in enumerate(others):
-                _vector(o.observation, env.observation_shapes["interaction"],
+                check_vector(o.observation, env.observation_shapes["interaction"],
                         f"others[{i}].observation")
 
         result = blend_log(task_logp, inter_logp, goal_probs[:, covered], mode)
@@ -500,7 +500,7 @@ def _alias(value: str) -> str:
         raise InvalidRequestError(str(exc), "alias") from None
 
 
-def _vector(values: Any, shape: Sequence[int], field_name: str) -> np.ndarray:
+def check_vector(values: Any, shape: Sequence[int], field_name: str) -> np.ndarray:
     """A finite float32 vector of exactly prod(shape) values."""
     try:
         arr = np.asarray(values, dtype=np.float32)
@@ -524,7 +524,7 @@ def _history(values: Any, gi_shape: Sequence[int], field_name: str) -> np.ndarra
         raise InvalidRequestError(
             f"{field_name}: expected the last {steps} observations, oldest first, got {got}",
             field_name)
-    return np.concatenate([_vector(v, gi_shape[1:], f"{field_name}[{k}]")
+    return np.concatenate([check_vector(v, gi_shape[1:], f"{field_name}[{k}]")
                            for k, v in enumerate(values)])
 
 

@@ -76,8 +76,8 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
         await asyncio.sleep(0.01)
     if rest.started:
         where = f"http://{options.rest_host}:{options.rest_port}"
-        grpc_where = (f", gRPC on {options.grpc_host}:{options.grpc_port}"
-                      if options.grpc_port is not None else "")
+        grpc_where = (f", gRPC on {options.grpc_host}:{grpc_mod.bound_port(grpc_server)}"
+                      if grpc_server is not None else "")
         print(f"coexist serving REST on {where} (API docs: {where}/docs){grpc_where}", flush=True)
     waiter = asyncio.create_task(stopping.wait())
     await asyncio.wait({rest_task, waiter}, return_when=asyncio.FIRST_COMPLETED)

@@ -30,7 +30,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
-from service.engine import Engine, _vector
+from service.engine import Engine, check_vector
 from service.errors import InvalidRequestError, ServiceError
 from service.grpc._generated.coexist.v1 import inference_pb2 as pb
 from service.schema import ActRequest, ActResponse, OtherAgent
@@ -185,7 +185,7 @@ class _Episode:
         for i, o in enumerate(msg.others):
             history = previous.get(o.id) or deque(maxlen=self.history_length)
             if o.own_observation:
-                history.append(_vector(o.own_observation, self.own_shape,
+                history.append(check_vector(o.own_observation, self.own_shape,
                                        f"others[{i}].own_observation"))
             self.histories[o.id] = history
             belief = o.WhichOneof("belief")

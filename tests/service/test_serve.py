@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from policy_store.store import PolicyStore
-from service.client import RestClient, ServiceCallError
+from service.client import GrpcClient, RestClient, ServiceCallError
 from service.schema import ActRequest, OtherAgent
 from tests.service.conftest import populate
 
@@ -42,17 +42,17 @@ def _request(**changes: object) -> ActRequest:
 
 
 @pytest.fixture
-def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, PolicyStore]]:
+def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, int, PolicyStore]]:
     url, root = f"sqlite:///{tmp_path / 's.sqlite'}", str(tmp_path / "art")
     store = PolicyStore.open(url, root, check_schema=False)
     store.upgrade()
     populate(store)
-    port = free_port()
+    port, grpc_port = free_port(), free_port()
     env = {**os.environ, "COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root,
            "COEXIST_RELOAD_INTERVAL_S": "0.2", "COEXIST_MAX_BATCH": "4000",
            "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port), "--grpc-port", "0",
+        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port), "--grpc-port", str(grpc_port),
          "--grace", "5", "--log-level", "warning"], env=env, cwd=REPO,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
@@ -67,7 +67,7 @@ def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, Polic
         assert time.monotonic() < deadline, "the server did not become ready"
         time.sleep(0.1)
     try:
-        yield proc, base, store
+        yield proc, base, grpc_port, store
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -76,11 +76,14 @@ def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, Polic
 
 
 def test_serves_follows_an_alias_and_drains_on_sigterm(
-    served: tuple[subprocess.Popen[bytes], str, PolicyStore]
+    served: tuple[subprocess.Popen[bytes], str, int, PolicyStore]
 ) -> None:
-    proc, base, store = served
+    proc, base, grpc_port, store = served
+    with GrpcClient(f"127.0.0.1:{grpc_port}") as grpc_client:
+        over_grpc = grpc_client.act_request(_request())
     with RestClient(base) as client:
         first = client.act_request(_request())
+        assert over_grpc.probs == pytest.approx(first.probs, abs=1e-6)  # one core, two adapters
         assert first.versions["task"] == "toy/task/red@1"
         assert sum(first.probs) == pytest.approx(1.0)
         with pytest.raises(ServiceCallError) as err:
