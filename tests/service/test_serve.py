@@ -52,8 +52,8 @@ def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, int, 
            "COEXIST_RELOAD_INTERVAL_S": "0.2", "COEXIST_MAX_BATCH": "4000",
            "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port), "--grpc-port", str(grpc_port),
-         "--grace", "5", "--log-level", "warning"], env=env, cwd=REPO,
+        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port),
+         "--grpc-port", str(grpc_port), "--grace", "5", "--log-level", "warning"], env=env, cwd=REPO,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
