@@ -118,16 +118,39 @@ def blend_log(
     goal_probs: np.ndarray,
     mode: Mode | str = Mode.ENTROPY,
 ) -> Blend:
-    """The rule for one step: task_logp (A,), interaction_logp (n, G, A), goal_probs (n, G)."""
+    """The rule for one step: task_logp (A,), interaction_logp (n, G, A), goal_probs (n, G).
+
+    The same arithmetic as :func:`blend_log_batch` without the batch axis and masks — this runs
+    on every served request, where each numpy call costs microseconds (the tests hold the two
+    forms equal).
+    """
+    mode = Mode(mode)
     task_logp = np.asarray(task_logp, dtype=np.float64)
     interaction_logp = np.asarray(interaction_logp, dtype=np.float64)
+    actions = task_logp.shape[-1]
     if interaction_logp.ndim != 3:
-        interaction_logp = interaction_logp.reshape(0, 0, task_logp.shape[-1])
-    out = blend_log_batch(task_logp[None], interaction_logp[None],
-                          np.asarray(goal_probs, dtype=np.float64).reshape(
-                              1, *interaction_logp.shape[:2]), mode)
-    return Blend(out.probs[0], float(out.task_weight[0]),  # type: ignore[index]
-                 out.interaction_weights[0])
+        interaction_logp = interaction_logp.reshape(0, 0, actions)
+    n, goals = interaction_logp.shape[:2]
+    task_probs = np.exp(task_logp)
+    if mode is Mode.TASK or n == 0 or goals == 0:
+        return Blend(task_probs, 1.0, np.zeros((n, goals)))
+    goal_probs = np.asarray(goal_probs, dtype=np.float64).reshape(n, goals)
+    if mode is Mode.EQUAL:
+        u, task_weight = goal_probs, 0.5
+    else:
+        entropy = -float(task_probs @ task_logp) / np.log(actions)
+        task_weight = 1.0 - min(max(entropy, 0.0), 1.0)
+        logm = np.logaddexp(task_logp, interaction_logp) - _LN2
+        divergence = ((task_probs * (task_logp - logm)).sum(-1)
+                      + (np.exp(interaction_logp) * (interaction_logp - logm)).sum(-1)) * (0.5 / _LN2)
+        u = goal_probs * np.sqrt(np.clip(divergence, 0.0, 1.0))
+    total = float(u.sum())
+    if total <= 0.0:
+        return Blend(task_probs, 1.0, np.zeros((n, goals)))
+    w_hat = u / total
+    mixed = task_weight * task_logp + (1.0 - task_weight) * np.einsum("ng,nga->a", w_hat, interaction_logp)
+    mixed = np.exp(mixed - mixed.max())
+    return Blend(mixed / mixed.sum(), task_weight, w_hat)
 
 
 def _safe_log(probs: np.ndarray) -> np.ndarray:

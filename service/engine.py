@@ -126,6 +126,8 @@ class Engine:
         self._cache = ByteLRU(self.settings.cache_bytes, self.stats)
         self._envs: dict[str, Environment] = {}
         self._aliases: dict[tuple[str, str], Any] = {}
+        # (env, alias) → the interaction refs it resolves to; cleared whenever an alias moves.
+        self._interaction_refs: dict[tuple[str, str], tuple[dict[str, str], list[str]]] = {}
         self._resolve_lock = threading.Lock()
         self._rng = random.Random()
         self._stop = threading.Event()
@@ -274,8 +276,13 @@ class Engine:
             raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
         # random.Random seeds in ~2 µs where a numpy Generator takes ~50 µs; one draw is all we need.
         draw = random.Random(seed).random() if seed is not None else self._rng.random()
-        cdf = np.cumsum(probs)
-        return int(min(np.searchsorted(cdf, draw * cdf[-1], side="right"), len(probs) - 1))
+        values = probs.tolist()
+        threshold, total = draw * sum(values), 0.0
+        for action, p in enumerate(values):  # |A| is small: a plain loop beats cumsum + searchsorted
+            total += p
+            if total > threshold:
+                return action
+        return len(values) - 1
 
     # -- goals of the others -----------------------------------------------------------------
 
@@ -383,16 +390,21 @@ class Engine:
     def _interaction_set(self, env: Environment, alias: str, pins: dict[str, Any]
                          ) -> _InteractionSet:
         pinned: dict[str, int] = pins.get("interaction", {})
-        refs: dict[str, str] = {}
-        skipped: list[str] = []
-        for goal in env.goals:
-            try:
-                refs[goal] = self._ref(PolicyId(env.name, PolicyKind.INTERACTION, goal), alias,
-                                       pinned.get(goal), f"versions.interaction.{goal}")
-            except NotFoundError:
-                if goal in pinned:
-                    raise
-                skipped.append(goal)
+        memo = None if pinned else self._interaction_refs.get((env.name, alias))
+        if memo is not None:
+            refs, skipped = memo
+        else:
+            refs, skipped = {}, []
+            for goal in env.goals:
+                try:
+                    refs[goal] = self._ref(PolicyId(env.name, PolicyKind.INTERACTION, goal), alias,
+                                           pinned.get(goal), f"versions.interaction.{goal}")
+                except NotFoundError:
+                    if goal in pinned:
+                        raise
+                    skipped.append(goal)
+            if refs and not pinned:
+                self._interaction_refs[(env.name, alias)] = (refs, skipped)
         if not refs:
             raise NotFoundError(
                 f"no interaction policies of {env.name} under alias {alias!r}: register them, "
@@ -446,6 +458,7 @@ class Engine:
                 except ServiceError:
                     log.warning("could not preload %s@%s; it will load on first use", name, number)
         with self._resolve_lock:
+            self._interaction_refs.clear()
             for key, number in moved.items():
                 old = self._aliases.get(key)
                 self._aliases[key] = number
@@ -470,8 +483,8 @@ class Engine:
 
 
 def _log_probs(logits: torch.Tensor) -> np.ndarray:
-    """log-softmax in torch (one op, float32 logits) widened to float64 for the blending math."""
-    return torch.log_softmax(logits.double(), dim=-1).numpy()
+    """log-softmax in torch (one op on the float32 logits), widened to float64 for the blending math."""
+    return torch.log_softmax(logits, dim=-1).numpy().astype(np.float64)
 
 
 def json_key(obj: Any) -> str:
@@ -524,6 +537,14 @@ def _history(values: Any, gi_shape: Sequence[int], field_name: str) -> np.ndarra
         raise InvalidRequestError(
             f"{field_name}: expected the last {steps} observations, oldest first, got {got}",
             field_name)
+    # Fast path: the steps convert as one block; only a block that fails is checked step by
+    # step, so the error names the step.
+    try:
+        block = np.asarray(values, dtype=np.float32).reshape(steps, -1)
+    except (TypeError, ValueError):
+        block = None
+    if block is not None and block.shape[1] == math.prod(gi_shape[1:]) and np.isfinite(block).all():
+        return block.reshape(-1)
     return np.concatenate([check_vector(v, gi_shape[1:], f"{field_name}[{k}]")
                            for k, v in enumerate(values)])
 
