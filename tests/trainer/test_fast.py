@@ -1,0 +1,58 @@
+"""The numpy rollout path computes what the torch module computes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from policy_store.networks import paper_spec, parse_spec
+from trainer.fast import FastNetwork, PolicyActor, log_softmax, sample_action
+from trainer.ppo import init_network
+
+
+@pytest.mark.parametrize(("shape", "conv"), [((4, 10, 10), False), ((27, 9, 7), True), ((3, 5, 6), True),
+                                             ((12,), False)])
+def test_fast_forward_equals_the_torch_module(shape: tuple[int, ...], conv: bool) -> None:
+    spec = parse_spec(paper_spec("task", shape, action_count=5, conv=conv))
+    module = init_network(spec, seed=1)
+    with torch.no_grad():  # non-zero biases too, so their layout is checked
+        for p in module.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    fast = FastNetwork.from_module(spec, module)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.random(shape, dtype=np.float32)
+        with torch.no_grad():
+            out = module(torch.from_numpy(x)[None])
+        np.testing.assert_allclose(fast.logits(x), out["policy"][0].numpy(), rtol=1e-4, atol=1e-5)
+        assert fast.value(x) == pytest.approx(float(out["value"][0, 0]), rel=1e-4, abs=1e-5)
+
+
+def test_views_of_the_module_follow_in_place_updates() -> None:
+    spec = parse_spec(paper_spec("task", (6,), action_count=3))
+    module = init_network(spec, seed=0)
+    fast = FastNetwork.from_module(spec, module)
+    x = np.ones(6, dtype=np.float32)
+    before = fast.value(x)
+    with torch.no_grad():
+        module.nets["value"].output.bias.add_(1.5)
+    assert fast.value(x) == pytest.approx(before + 1.5, abs=1e-6)
+
+
+def test_sampling_follows_the_softmax() -> None:
+    logits = np.log(np.array([0.1, 0.6, 0.3]))
+    rng = np.random.default_rng(0)
+    draws = [sample_action(logits, rng) for _ in range(20_000)]
+    freq = np.bincount([a for a, _ in draws], minlength=3) / len(draws)
+    np.testing.assert_allclose(freq, [0.1, 0.6, 0.3], atol=0.015)
+    action, logp = draws[0]
+    assert logp == pytest.approx(log_softmax(logits)[action])
+
+
+def test_greedy_actor_takes_the_most_probable_action() -> None:
+    spec = parse_spec(paper_spec("task", (4,), action_count=3, hidden=(8,)))
+    tensors = {k: v.numpy() for k, v in init_network(spec, 0).state_dict_for_artifact().items()}
+    tensors["policy.output.bias"] = np.array([0.0, 5.0, 0.0], dtype=np.float32)
+    actor = PolicyActor(FastNetwork(spec, tensors), np.random.default_rng(0), greedy=True)
+    assert actor(np.zeros(4, dtype=np.float32)) == 1
