@@ -30,9 +30,12 @@ REPEAT = 300
 def _loop_baseline(store: PolicyStore, req: ActRequest, goals: tuple[str, ...]) -> Any:
     """Each policy module called on its own: task, GI per other, interaction per goal × other."""
     env = store.get_environment(req.env)
-    task = store.load(f"{req.env}/task/{req.goal}:production").build_module()
+    # Only the heads a step needs (a task policy's critic is not evaluated).
+    task = store.load(f"{req.env}/task/{req.goal}:production").build_module().nets["policy"]
     gi = store.load(PolicyId(req.env, PolicyKind.GOAL_INFERENCE).name + ":production").build_module()
-    inter = [store.load(f"{req.env}/interaction/{g}:production").build_module() for g in goals]
+    gi = gi.nets["goal"]
+    inter = [store.load(f"{req.env}/interaction/{g}:production").build_module().nets["policy"]
+             for g in goals]
     covered = [env.goals.index(g) for g in goals]
     obs = torch.tensor(np.asarray(req.observation, dtype=np.float32))[None]
     views = [torch.tensor(np.asarray(o.observation, dtype=np.float32))[None] for o in req.others]
@@ -41,10 +44,9 @@ def _loop_baseline(store: PolicyStore, req: ActRequest, goals: tuple[str, ...]) 
 
     @torch.inference_mode()
     def run() -> np.ndarray:
-        task_logp = log_softmax(task(obs)["policy"][0].double().numpy())
-        gp = np.stack([np.exp(log_softmax(gi(h)["goal"][0].double().numpy())) for h in hist])
-        inter_logp = np.stack([[log_softmax(m(v)["policy"][0].double().numpy()) for m in inter]
-                               for v in views])
+        task_logp = log_softmax(task(obs)[0].double().numpy())
+        gp = np.stack([np.exp(log_softmax(gi(h)[0].double().numpy())) for h in hist])
+        inter_logp = np.stack([[log_softmax(m(v)[0].double().numpy()) for m in inter] for v in views])
         return blend_log(task_logp, inter_logp, gp[:, covered]).probs
 
     return run

@@ -18,7 +18,9 @@ COOKING_RIGHT_GOALS = ("bread_tomato", "bread_carrot", "bread_banana", "bread_pe
 def _register(store: PolicyStore, env: str, kind: str, goal: str, shapes: dict[str, list[int]],
               actions: int, goals: int, seed: int) -> None:
     view = {"task": "task", "interaction": "interaction", "goal_inference": "goal_inference"}[kind]
-    spec = paper_spec(kind, shapes[view], action_count=actions, goal_count=goals)
+    # The paper (§3.5): MLPs in particle, one 3×3 convolution first in cooking and foraging.
+    spec = paper_spec(kind, shapes[view], action_count=actions, goal_count=goals,
+                      conv=env != "particle")
     weights = encode_safetensors(init_tensors(parse_spec(spec), seed))
     store.register(env, kind, goal, weights, spec, actor="bench", aliases=["production"])
 

@@ -231,7 +231,7 @@ class Engine:
                                       f"others[{i}].observation") for i, o in enumerate(others)])
             assert iset.stack is not None
             logits = iset.stack.forward_shared(torch.from_numpy(views))  # (Gc, n, A)
-            inter_logp = _log_probs(logits.transpose(0, 1).contiguous())
+            inter_logp = _log_probs(logits.transpose(0, 1))
         else:
             for i, o in enumerate(others):
                 check_vector(o.observation, env.observation_shapes["interaction"],
@@ -241,17 +241,15 @@ class Engine:
         probs = result.probs
         action = self._choose(probs, req.sample, req.seed)
         weights = result.interaction_weights
+        covered_goals = [goals[k] for k in covered.tolist()]
         others_out = [
-            OtherResult(
-                id=o.id,
-                goal_probs={g: float(goal_probs[i, k]) for k, g in enumerate(goals)},
-                weights={goals[int(k)]: float(weights[i, j]) for j, k in enumerate(covered)},
-            )
-            for i, o in enumerate(others)
+            OtherResult(id=o.id, goal_probs=dict(zip(goals, gp, strict=True)),
+                        weights=dict(zip(covered_goals, w, strict=True)))
+            for o, gp, w in zip(others, goal_probs.tolist(), weights.tolist(), strict=True)
         ]
         self.stats.by_mode[mode.value] = self.stats.by_mode.get(mode.value, 0) + 1
         response = ActResponse(
-            probs=[float(p) for p in probs],
+            probs=probs.tolist(),
             action=action,
             task_weight=float(result.task_weight),
             others=others_out,
@@ -483,8 +481,11 @@ class Engine:
 
 
 def _log_probs(logits: torch.Tensor) -> np.ndarray:
-    """log-softmax in torch (one op on the float32 logits), widened to float64 for the blending math."""
-    return torch.log_softmax(logits, dim=-1).numpy().astype(np.float64)
+    """log-softmax of float32 logits, in float64 for the blending math."""
+    z = logits.numpy().astype(np.float64)  # a copy: contiguous even from a transposed view
+    z -= z.max(axis=-1, keepdims=True)
+    z -= np.log(np.exp(z).sum(axis=-1, keepdims=True))
+    return z
 
 
 def json_key(obj: Any) -> str:

@@ -42,6 +42,13 @@ class StackedPolicies:
         for i in range(len(net.hidden)):
             self.layers.append(self._layer(stack(f"hidden.{i}.weight"), stack(f"hidden.{i}.bias")))
         self.output = self._layer(stack("output.weight"), stack("output.bias"))
+        # An MLP's first layer reads the same observation for every policy: one GEMM against the
+        # G weight matrices side by side, (in, G·out), instead of G small batched products.
+        self.shared_first: tuple[torch.Tensor, torch.Tensor] | None = None
+        if self.conv_weight is None and self.layers:
+            weight, bias = self.layers.pop(0)  # (G, in, out), (G, 1, out)
+            self.shared_first = (weight.permute(1, 0, 2).reshape(weight.shape[1], -1).contiguous(),
+                                 bias.reshape(-1).contiguous())
         self.nbytes = sum(t.numel() * t.element_size() for t in self._tensors())
 
     @staticmethod
@@ -49,7 +56,8 @@ class StackedPolicies:
         return weight.transpose(1, 2).contiguous(), bias.unsqueeze(1).contiguous()
 
     def _tensors(self) -> list[torch.Tensor]:
-        out = [t for pair in [*self.layers, self.output] for t in pair]
+        pairs = [*self.layers, self.output] + ([self.shared_first] if self.shared_first else [])
+        out = [t for pair in pairs for t in pair]
         if self.conv_weight is not None and self.conv_bias is not None:
             out += [self.conv_weight, self.conv_bias]
         return out
@@ -63,6 +71,10 @@ class StackedPolicies:
                 x.reshape(batch, *self.spec.input_shape), self.conv_weight, self.conv_bias,
                 padding=self.conv_padding))
             # (B, G·C_out, H, W) → (G, B, C_out·H·W), channel-major as the single module flattens.
+            h = h.reshape(batch, self.count, -1).transpose(0, 1)
+        elif self.shared_first is not None:
+            weight, bias = self.shared_first
+            h = self.activation(torch.addmm(bias, x.reshape(batch, -1), weight))  # (B, G·out)
             h = h.reshape(batch, self.count, -1).transpose(0, 1)
         else:
             h = x.reshape(1, batch, -1).expand(self.count, batch, -1)
