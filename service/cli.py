@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 
 from policy_store.cli import app as store_app
-from trainer.cli import env_app
+from trainer.cli import env_app, train_plan
 
 app = typer.Typer(
     name="coexist",
@@ -20,6 +20,7 @@ app = typer.Typer(
 )
 app.add_typer(store_app, name="store")
 app.add_typer(env_app, name="env")
+app.command("train")(train_plan)
 
 
 @app.command()

@@ -110,3 +110,83 @@ def _clean_errors() -> Iterator[None]:
     except (ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
+
+
+def train_plan(
+    plan: Path = typer.Argument(..., help="A training plan (TOML), e.g. trainer/plans/particle.toml."),
+    database_url: str | None = typer.Option(
+        None, "--database-url", help="The store's database (default: COEXIST_DATABASE_URL)."),
+    artifact_root: str | None = typer.Option(
+        None, "--artifact-root", help="Where artifacts live (default: COEXIST_ARTIFACT_ROOT)."),
+    jobs: int = typer.Option(0, "--jobs", "-j", help="Jobs side by side (processes); 0 = one per core, "
+                             "1 = in this process."),
+    out: Path | None = typer.Option(None, "--out", help="Where curves (PNG) and the run summary go "
+                                    "(default: runs/<plan name>)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars per job."),
+) -> None:
+    """Train a plan's policies into the store; jobs already there (same plan and seed) are skipped."""
+    from policy_store.config import StoreSettings
+    from policy_store.errors import StoreError
+    from trainer.plan import InlineExecutor, LocalExecutor, PlanError, default_workers, load_plan, run_plan
+
+    with _clean_errors():
+        try:
+            parsed = load_plan(plan)
+        except PlanError as exc:
+            raise ValueError(str(exc)) from None
+        settings = StoreSettings()
+        url = database_url or settings.database_url
+        out_dir = out or Path("runs") / parsed.name
+        workers = jobs or default_workers()
+        with _plan_progress(parsed, enabled=progress) as (on_event, report_inline):
+            executor = InlineExecutor(report_inline) if workers == 1 else LocalExecutor(workers)
+            try:
+                report = run_plan(parsed, database_url=url, artifact_root=artifact_root,
+                                  executor=executor, out_dir=out_dir, on_event=on_event)
+            except StoreError as exc:
+                raise ValueError(str(exc)) from None
+        out_dir.mkdir(parents=True, exist_ok=True)
+        summary = {"plan": parsed.name, "trained": report.trained, "skipped": report.skipped,
+                   "failed": report.failed, "summaries": report.summaries}
+        (out_dir / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        typer.echo(f"{len(report.trained)} trained, {len(report.skipped)} skipped, "
+                   f"{len(report.failed)} failed; summary in {out_dir / 'run.json'}")
+        for job_id, why in report.failed.items():
+            typer.echo(f"failed: {job_id}: {why}", err=True)
+        if not report.ok:
+            raise typer.Exit(code=1)
+
+
+@contextmanager
+def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
+    """One rich progress bar per job (episodes, steps/s, current return), fed by plan events."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bars = Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[speed]:>12} {task.fields[ret]:>14} {task.fields[state]}"),
+                    TimeElapsedColumn(), disable=not enabled)
+    tasks = {j.id: bars.add_task(j.id, total=j.episodes, start=False, speed="", ret="", state="waiting")
+             for j in plan.jobs}
+
+    def on_progress(job_id: str, stats: dict[str, float]) -> None:
+        fields: dict[str, Any] = {"completed": stats.get("episodes", 0)}
+        if "steps_per_s" in stats:
+            fields["speed"] = f"{stats['steps_per_s']:,.0f} st/s"
+        if stats.get("mean_return") == stats.get("mean_return") and "mean_return" in stats:
+            fields["ret"] = f"return {stats['mean_return']:.3g}"
+        bars.update(tasks[job_id], **fields)
+
+    def on_event(job_id: str, event: str, details: dict[str, Any]) -> None:
+        task = tasks[job_id]
+        if event == "started":
+            bars.start_task(task)
+            bars.update(task, state="running")
+        elif event == "progress":
+            on_progress(job_id, details)
+        elif event in ("skipped", "finished"):
+            bars.update(task, completed=plan.job(job_id).episodes, state=f"{event} {details.get('ref', '')}")
+        elif event == "failed":
+            bars.update(task, state="failed")
+
+    with bars:
+        yield on_event, on_progress

@@ -1,0 +1,152 @@
+"""Training plans: parsing, a tiny plan end to end into a temporary store, resuming after a kill."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from policy_store.store import PolicyStore
+from trainer.plan import (
+    Executor,
+    InlineExecutor,
+    LocalExecutor,
+    PlanError,
+    PlanReport,
+    load_plan,
+    parse_plan,
+    run_plan,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "trainer" / "plans" / "tiny.toml"
+
+
+def _store(url: str, root: Path) -> PolicyStore:
+    store = PolicyStore.open(url, str(root / "artifacts"), check_schema=False)
+    store.upgrade()
+    return store
+
+
+def _run(url: str, root: Path, executor: Executor | None = None) -> PlanReport:
+    return run_plan(load_plan(TINY), database_url=url, artifact_root=str(root / "artifacts"),
+                    executor=executor or InlineExecutor(), out_dir=root / "run")
+
+
+def _digests(store: PolicyStore) -> dict[str, str]:
+    return {v.ref: v.digest for v in store.list_versions(limit=100).items}
+
+
+def test_every_shipped_plan_parses_into_the_papers_graph() -> None:
+    budgets = {"cooking": 6000, "particle": 200, "foraging": 1000}
+    for env, episodes in budgets.items():
+        plan = load_plan(ROOT / "trainer" / "plans" / f"{env}.toml")
+        tasks = [j for j in plan.jobs if j.kind == "task"]
+        assert tasks and all(j.episodes == episodes for j in tasks)
+        for job in plan.jobs:
+            if job.kind != "task":
+                assert plan.depends[job.id] and all(d.startswith("task/") for d in plan.depends[job.id])
+
+
+def test_tiny_plan_end_to_end_then_everything_is_skipped(database_url: str, tmp_path: Path) -> None:
+    store = _store(database_url, tmp_path)
+    report = _run(database_url, tmp_path)
+    assert report.ok and not report.skipped
+    assert set(report.trained) == {"task/a0/seed0", "task/e4/seed0", "goal_inference/seed0",
+                                   "interaction/a0/seed0", "joint/e4+a0/seed0"}
+    interaction = store.get_version("particle/interaction/a0@1")
+    assert interaction.trained_against == ("particle/task/a0@1",)
+    assert "production" in interaction.aliases
+    joint = store.get_version("particle/joint/e4+a0@1")
+    assert joint.trained_against == ("particle/task/a0@1",)  # the partner's task policy
+    assert joint.metadata["training_cost"]["env_steps"] == 10 * 10
+    assert joint.metadata["training_cost"]["combinations_for_this_team_size"] == 35 * 35
+    task = store.get_version("particle/task/a0@1")
+    meta: dict[str, Any] = task.metadata
+    assert meta["seed"] == 0 and meta["plan"]["name"] == "tiny" and meta["budget"] == {"episodes": 20}
+    assert meta["hyperparameters"]["rollout_steps"] == 100 and meta["hyperparameters"]["gamma"] == 0.99
+    assert len(meta["curves"]["episode_return"]) == 20 and meta["code_revision"]
+    gi = store.get_version("particle/goal_inference@1")
+    assert len(gi.metadata["accuracy_by_time"]) == 10
+    assert gi.trained_against == ("particle/task/a0@1", "particle/task/e4@1")
+    assert (tmp_path / "run" / "task_a0_seed0.png").stat().st_size > 1000
+    store.load("particle/interaction/a0@1").build_module()  # loads as the service would
+
+    again = _run(database_url, tmp_path)
+    assert not again.trained and set(again.skipped) == set(report.trained)
+    assert len(store.list_versions(limit=100).items) == 5
+    store.close()
+
+
+def test_resume_after_a_killed_run_skips_finished_jobs_and_reproduces_the_weights(tmp_path: Path) -> None:
+    reference_root = tmp_path / "reference"
+    reference_url = f"sqlite:///{reference_root}/s.sqlite"
+    reference_root.mkdir()
+    reference = _store(reference_url, reference_root)
+    assert _run(reference_url, reference_root, LocalExecutor(2)).ok  # two worker processes
+
+    root = tmp_path / "killed"
+    root.mkdir()
+    url = f"sqlite:///{root}/s.sqlite"
+    store = _store(url, root)
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(TINY),
+           "--database-url", url, "--artifact-root", str(root / "artifacts"), "--jobs", "1",
+           "--no-progress", "--out", str(root / "run")]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=os.environ | {"PYTHONHASHSEED": "0"})
+    deadline = time.monotonic() + 60
+    while not store.list_versions(limit=10).items and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = _digests(store)
+    assert before, "the first run registered nothing before it was killed"
+
+    report = _run(url, root)
+    assert report.ok
+    assert {store.get_version(ref).ref for ref in report.skipped.values()} == set(before)
+    assert set(report.trained) | set(report.skipped) == set(load_plan(TINY).depends)
+    assert _digests(store) == _digests(reference)  # same seed, same weights, killed or not
+    store.close()
+    reference.close()
+
+
+def _tiny_raw() -> dict[str, Any]:
+    return tomllib.loads(TINY.read_text())
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda r: r.update(extra=1), "unknown key"),
+    (lambda r: r.pop("task"), r"needs a \[task\]"),
+    (lambda r: r["task"].update(goals=["zz"]), "unknown goal 'zz'"),
+    (lambda r: r["task"].update(episodes=0), "episodes must be a positive integer"),
+    (lambda r: r["ppo"].update(gama=0.9), "unknown ppo setting"),
+    (lambda r: r["interaction"].update(goals=["c2"]), r"needs task policies for \['c2'\]"),
+    (lambda r: r["joint"].update(goals=["a0"]), "joined by"),
+    (lambda r: r.update(env="kitchen"), "unknown environment"),
+])
+def test_bad_plans_are_refused_naming_the_problem(change: Any, message: str) -> None:
+    raw = _tiny_raw()
+    change(raw)
+    with pytest.raises(PlanError, match=message):
+        parse_plan(raw)
+
+
+def test_fingerprints_change_with_settings_and_inputs() -> None:
+    base = parse_plan(_tiny_raw())
+    raw = _tiny_raw()
+    raw["task"]["episodes"] = 21
+    changed = parse_plan(raw)
+    fp = {j.id: j.fingerprint for j in base.jobs}
+    fp2 = {j.id: j.fingerprint for j in changed.jobs}
+    assert all(fp[k] != fp2[k] for k in fp)  # every job reads a task policy, so all change
+    raw = _tiny_raw()
+    raw["joint"]["episodes"] = 11
+    assert {j.id for j in parse_plan(raw).jobs if j.fingerprint != fp[j.id]} == {"joint/e4+a0/seed0"}

@@ -1,0 +1,180 @@
+"""One plan job, start to finish: load its inputs from the store, train, register the result.
+
+A job is described by a plain, picklable :class:`JobSpec` so that any executor (a local process
+pool, the calling process, later a Ray cluster) can run :func:`run_job` wherever it likes; the
+store is the only thing jobs share. What each kind writes into the store is listed in
+``docs/training.md``.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from policy_store.artifacts import encode_safetensors
+from policy_store.networks import paper_spec
+from policy_store.store import PolicyStore
+from trainer import curves, envs
+from trainer.fast import FastNetwork
+from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
+from trainer.joint import train_joint
+from trainer.ppo import PPOConfig, TrainResult, train
+from trainer.views import goal_sampler, interaction_view, observation_shape, task_view
+
+Report = Callable[[str, dict[str, float]], None]
+"""Progress: (job id, figures such as episodes, steps_per_s, mean_return)."""
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """Everything a job needs, as plain data."""
+
+    id: str
+    kind: str
+    """task | goal_inference | interaction | joint."""
+    env: str
+    goal: str
+    seed: int
+    episodes: int
+    fingerprint: str
+    plan: str
+    env_options: dict[str, Any] = field(default_factory=dict)
+    ppo: dict[str, Any] = field(default_factory=dict)
+    network: dict[str, Any] = field(default_factory=dict)
+    fit: dict[str, Any] = field(default_factory=dict)
+    """Goal inference: GIConfig's fields, plus ``stride`` of the recording."""
+    needs: tuple[str, ...] = ()
+    """Goals whose task policies this job reads (their versions come in ``RunContext.inputs``)."""
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """Where a job runs against and what it was given."""
+
+    database_url: str
+    artifact_root: str | None
+    out_dir: str
+    code_revision: str
+    actor: str
+    alias: str | None
+    inputs: dict[str, str] = field(default_factory=dict)
+    """Goal → exact task-policy ref (``env/task/goal@N``) of every goal the job needs."""
+
+
+def _spec_for(job: JobSpec) -> dict[str, Any]:
+    env = envs.make(job.env)
+    spec = env.spec()
+    shape = observation_shape(job.env, job.kind)
+    conv = job.network.get("conv")
+    hidden = tuple(job.network.get("hidden", (64, 64)))
+    return paper_spec(job.kind, shape, action_count=spec.action_count, goal_count=len(spec.goals),
+                      conv=conv, hidden=hidden)
+
+
+def _load_inputs(store: PolicyStore, ctx: RunContext) -> dict[str, FastNetwork]:
+    networks = {}
+    for goal, ref in ctx.inputs.items():
+        loaded = store.load(ref)
+        networks[goal] = FastNetwork(loaded.spec, loaded.tensors)
+    return networks
+
+
+def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
+    return {"summary": result.summary(),
+            "curves": curves.ppo_curves(result.episodes.returns, result.episodes.completed, result.updates)}
+
+
+def _train_ppo_job(job: JobSpec, partners: dict[str, FastNetwork], spec: dict[str, Any],
+                   progress: Callable[[dict[str, float]], None]) -> tuple[TrainResult, dict[str, Any]]:
+    config = PPOConfig.from_dict(job.ppo)
+    extra: dict[str, Any] = {}
+    if job.kind == "task":
+        view, learner = task_view(job.env, job.goal, job.env_options)
+        extra["learner_agent"] = learner
+        result = train(view, spec, config, episodes=job.episodes, seed=job.seed, progress=progress)
+    elif job.kind == "interaction":
+        view = interaction_view(job.env, job.goal, partners[job.goal], job.env_options, job.seed)
+        result = train(view, spec, config, episodes=job.episodes, seed=job.seed, progress=progress)
+    else:
+        result, cost = train_joint(job.env, job.goal, partners, spec, config, options=job.env_options,
+                                   episodes=job.episodes, seed=job.seed, progress=progress)
+        extra["training_cost"] = cost
+    extra["hyperparameters"] = config.as_dict()
+    return result, extra
+
+
+def _train_gi_job(job: JobSpec, policies: dict[str, FastNetwork], spec: dict[str, Any],
+                  report: Report) -> tuple[dict[str, Any], dict[str, Any]]:
+    fit = dict(job.fit)
+    stride = int(fit.pop("stride", 1))
+    config = GIConfig.from_dict(fit)
+    options = dict(job.env_options) | {"n_agents": int(job.env_options.get("n_agents", 2))}
+    env = envs.make(job.env, **options)
+    data = record_episodes(env, policies, job.episodes, job.seed, stride=stride,
+                           reset_options=goal_sampler({})(env))
+    report(job.id, {"episodes": float(job.episodes)})
+    result = train_goal_inference(data, spec, config, job.seed)
+    meta = {
+        "summary": {"samples": len(data), "validation_accuracy": result.validation_accuracy,
+                    "chance": result.chance, "wall_time_s": round(result.wall_time_s, 3)},
+        "accuracy_by_time": result.accuracy_by_time,
+        "curves": {"accuracy_by_time": result.accuracy_by_time, "chance": result.chance,
+                   "loss": [round(v, 5) for v in result.loss_curve]},
+        "hyperparameters": {**vars(config), "stride": stride},
+    }
+    return result.tensors(), meta
+
+
+def _safe_name(job_id: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", job_id)
+
+
+def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
+    """Train ``job``, register it, draw its curves; returns ``{"ref", "summary", "png"}``."""
+    store = PolicyStore.open(ctx.database_url, ctx.artifact_root)
+    try:
+        inputs = _load_inputs(store, ctx)
+        spec = _spec_for(job)
+
+        def progress(stats: dict[str, float]) -> None:
+            report(job.id, stats)
+
+        if job.kind == "goal_inference":
+            tensors, meta = _train_gi_job(job, inputs, spec, report)
+        else:
+            result, meta = _train_ppo_job(job, inputs, spec, progress)
+            meta |= _ppo_metadata(result)
+            tensors = result.tensors()
+        meta |= {
+            "plan": {"name": job.plan, "job": job.id, "fingerprint": job.fingerprint},
+            "seed": job.seed,
+            "budget": {"episodes": job.episodes},
+            "env_options": job.env_options,
+            "code_revision": ctx.code_revision,
+            "trainer": "coexist.trainer/1",
+        }
+        version = store.register(
+            job.env, job.kind, "" if job.kind == "goal_inference" else job.goal,
+            encode_safetensors(tensors), spec, actor=ctx.actor, metadata=_json_safe(meta),
+            trained_against=sorted(ctx.inputs.values()),
+            aliases=[ctx.alias] if ctx.alias else [],
+        )
+    finally:
+        store.close()
+    png_path = Path(ctx.out_dir) / f"{_safe_name(job.id)}.png"
+    png = curves.draw(meta["curves"], f"{version.ref} ({job.id})", png_path)
+    return {"ref": version.ref, "summary": meta["summary"], "png": str(png) if png else None}
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN and infinities become null (JSON has neither)."""
+    if isinstance(value, float):
+        return None if value != value or value in (float("inf"), float("-inf")) else value
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value

@@ -1,0 +1,438 @@
+"""Training plans: a TOML file per environment describing what to train, turned into a job graph
+and run — jobs in parallel up to the cores, each registering its result in the store.
+
+The graph follows the paper's §3.5: task policies first; the goal-inference data and model, the
+interaction policies and the joint baseline read task policies, so they wait for them. Every job
+has a *fingerprint* (a hash of the plan's name, the job and every setting that shapes its result,
+including its inputs' fingerprints); a job whose fingerprint is already in the store's metadata is
+skipped and its version reused, which is how an interrupted plan resumes. The format is documented
+in ``docs/training.md``; ``trainer/plans/`` holds the plans.
+
+Executors are the seam for running elsewhere: anything with ``submit(job, ctx) -> Future`` and
+``shutdown()`` can run the graph (:class:`InlineExecutor` in this process, :class:`LocalExecutor`
+in a process pool; a Ray executor is a later addition of the same shape).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import queue
+import subprocess
+import tomllib
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+from trainer.jobs import JobSpec, Report, RunContext, run_job
+
+KINDS = ("task", "goal_inference", "interaction", "joint")
+_SECTION_KEYS = {
+    "task": {"goals", "episodes", "env_options", "ppo"},
+    "goal_inference": {"episodes", "env_options", "fit", "goals"},
+    "interaction": {"goals", "episodes", "env_options", "ppo"},
+    "joint": {"goals", "episodes", "env_options", "ppo"},
+}
+_TOP_KEYS = {"name", "env", "seeds", "alias", "ppo", "network", "env_options", *KINDS}
+
+
+class PlanError(ValueError):
+    """A plan file that cannot be run; the message names the key."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The plan file
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A parsed plan: its jobs in dependency order."""
+
+    name: str
+    env: str
+    seeds: tuple[int, ...]
+    alias: str | None
+    jobs: tuple[JobSpec, ...]
+    depends: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """Job id → ids of the jobs it waits for."""
+
+    def job(self, job_id: str) -> JobSpec:
+        """The job named ``job_id``."""
+        return next(j for j in self.jobs if j.id == job_id)
+
+
+def _fingerprint(payload: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _goals(section: dict[str, Any], all_goals: tuple[str, ...], where: str) -> list[str]:
+    goals = section.get("goals", "all")
+    if goals == "all":
+        return list(all_goals)
+    if not isinstance(goals, list) or not all(isinstance(g, str) for g in goals) or not goals:
+        raise PlanError(f"{where}.goals must be \"all\" or a non-empty list of goal names")
+    return goals
+
+
+def _episodes(section: dict[str, Any], where: str) -> int:
+    value = section.get("episodes")
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise PlanError(f"{where}.episodes must be a positive integer, got {value!r}")
+    return value
+
+
+def _table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise PlanError(f"{where}.{key} must be a table")
+    return dict(value)
+
+
+def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
+    """A plan from its parsed TOML; a PlanError names the first thing wrong."""
+    from trainer import envs
+    from trainer.jobs import JobSpec
+    from trainer.ppo import PPOConfig
+    from trainer.views import learner_agent
+
+    unknown = sorted(set(raw) - _TOP_KEYS)
+    if unknown:
+        raise PlanError(f"{source}: unknown key(s) {unknown}; known: {sorted(_TOP_KEYS)}")
+    for key in ("name", "env"):
+        if not isinstance(raw.get(key), str) or not raw[key]:
+            raise PlanError(f"{source}: '{key}' must be a non-empty string")
+    name, env_name = raw["name"], raw["env"]
+    try:
+        env_goals = tuple(envs.make(env_name).goals)
+    except ValueError as exc:
+        raise PlanError(f"{source}: env: {exc}") from None
+    seeds = raw.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
+        raise PlanError(f"{source}: seeds must be a non-empty list of integers")
+    alias = raw.get("alias")
+    if alias is not None and not isinstance(alias, str):
+        raise PlanError(f"{source}: alias must be a string")
+    if "task" not in raw:
+        raise PlanError(f"{source}: a plan needs a [task] section (everything else reads task policies)")
+    base_ppo = _table(raw, "ppo", source)
+    network = _table(raw, "network", source)
+    network.setdefault("conv", env_name != "particle")  # the paper: FC only on particle (§3.5)
+    base_options = _table(raw, "env_options", source)
+
+    sections: dict[str, dict[str, Any]] = {}
+    for kind in KINDS:
+        if kind in raw:
+            section = raw[kind]
+            if not isinstance(section, dict):
+                raise PlanError(f"{source}: [{kind}] must be a table")
+            extra = sorted(set(section) - _SECTION_KEYS[kind])
+            if extra:
+                raise PlanError(f"{source}: unknown key(s) {extra} in [{kind}]")
+            sections[kind] = section
+
+    jobs: list[JobSpec] = []
+    depends: dict[str, tuple[str, ...]] = {}
+    for seed in seeds:
+        task_ids: dict[str, JobSpec] = {}
+
+        def add(kind: str, goal: str, section: dict[str, Any], needs: list[str], *, seed: int = seed,
+                task_ids: dict[str, JobSpec] = task_ids) -> JobSpec:
+            where = f"{source}: [{kind}]"
+            ppo = base_ppo | _table(section, "ppo", where) if kind != "goal_inference" else {}
+            if ppo:
+                try:
+                    PPOConfig.from_dict(ppo)
+                except (TypeError, ValueError) as exc:
+                    raise PlanError(f"{where}.ppo: {exc}") from None
+            missing = [g for g in needs if g not in task_ids]
+            if missing:
+                raise PlanError(f"{where}: needs task policies for {missing}, which [task] does not train")
+            job_id = f"{kind}/{goal}/seed{seed}" if goal else f"{kind}/seed{seed}"
+            options = base_options | _table(section, "env_options", where)
+            fit = _table(section, "fit", where) if kind == "goal_inference" else {}
+            episodes = _episodes(section, where)
+            inputs = {g: task_ids[g].fingerprint for g in needs}
+            fingerprint = _fingerprint({"plan": name, "env": env_name, "job": job_id, "episodes": episodes,
+                                        "options": options, "ppo": ppo, "network": network, "fit": fit,
+                                        "inputs": inputs})
+            job = JobSpec(job_id, kind, env_name, goal, seed, episodes, fingerprint, name, options, ppo,
+                          network, fit, tuple(needs))
+            jobs.append(job)
+            depends[job_id] = tuple(task_ids[g].id for g in needs)
+            return job
+
+        for goal in _goals(sections["task"], env_goals, f"{source}: [task]"):
+            if goal not in env_goals:
+                raise PlanError(f"{source}: [task].goals: unknown goal {goal!r} of {env_name!r}")
+            try:
+                learner_agent(env_name, goal)
+            except ValueError as exc:
+                raise PlanError(f"{source}: [task]: {exc}") from None
+            task_ids[goal] = add("task", goal, sections["task"], [])
+        if "goal_inference" in sections:
+            gi = sections["goal_inference"]
+            add("goal_inference", "", gi, _goals(gi, tuple(task_ids), f"{source}: [goal_inference]"))
+        if "interaction" in sections:
+            for goal in _goals(sections["interaction"], tuple(task_ids), f"{source}: [interaction]"):
+                add("interaction", goal, sections["interaction"], [goal])
+        if "joint" in sections:
+            from trainer.joint import parse_combination
+
+            combos = sections["joint"].get("goals")
+            if not isinstance(combos, list) or not combos:
+                raise PlanError(f"{source}: [joint].goals must list goal combinations like \"g0+g1\"")
+            for combo in combos:
+                try:
+                    parts = parse_combination(combo)
+                except (ValueError, AttributeError) as exc:
+                    raise PlanError(f"{source}: [joint].goals: {exc}") from None
+                add("joint", combo, sections["joint"], sorted(set(parts[1:])))
+    return Plan(name, env_name, tuple(seeds), alias, tuple(jobs), depends)
+
+
+def load_plan(path: str | Path) -> Plan:
+    """Read and parse a plan file."""
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except OSError as exc:
+        raise PlanError(f"cannot read plan {str(p)!r}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PlanError(f"{p}: not valid TOML: {exc}") from None
+    return parse_plan(raw, source=str(p))
+
+
+# ---------------------------------------------------------------------------------------------
+# Executors
+
+
+class Executor(Protocol):
+    """Runs jobs somewhere; the scheduler only submits and waits on the futures."""
+
+    def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
+        """Start ``job``; the future resolves to ``run_job``'s result."""
+        ...
+
+    def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
+        """Progress reports that arrived since the last call."""
+        ...
+
+    def shutdown(self) -> None:
+        """Stop accepting jobs and release the workers."""
+        ...
+
+
+class InlineExecutor:
+    """Runs each job in the calling process, synchronously (``--jobs 1``, tests, debugging)."""
+
+    def __init__(self, report: Report | None = None) -> None:
+        self._report: Report = report or (lambda job_id, stats: None)
+
+    def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
+        """Run the job now; its outcome (or its exception) is in the returned future."""
+        future: Future[dict[str, Any]] = Future()
+        try:
+            future.set_result(run_job(job, ctx, self._report))
+        except Exception as exc:
+            future.set_exception(exc)
+        return future
+
+    def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
+        """Inline jobs report straight to the callback."""
+        return iter(())
+
+    def shutdown(self) -> None:
+        """Nothing to release."""
+
+
+_PROGRESS_QUEUE: Any = None
+
+
+def _worker_init(progress_queue: Any) -> None:
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = progress_queue
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _queue_report(job_id: str, stats: dict[str, float]) -> None:
+    if _PROGRESS_QUEUE is not None:
+        _PROGRESS_QUEUE.put((job_id, stats))
+
+
+def _run_in_worker(job: JobSpec, ctx: RunContext) -> dict[str, Any]:
+    return run_job(job, ctx, _queue_report)
+
+
+class LocalExecutor:
+    """A pool of ``workers`` processes on this machine (spawned: no forked torch state)."""
+
+    def __init__(self, workers: int) -> None:
+        context = multiprocessing.get_context("spawn")
+        self._queue = context.Queue()
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                         initializer=_worker_init, initargs=(self._queue,))
+
+    def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
+        """Queue the job on the pool."""
+        return self._pool.submit(_run_in_worker, job, ctx)
+
+    def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
+        """Drain the workers' progress reports."""
+        while True:
+            try:
+                yield self._queue.get_nowait()
+            except queue.Empty:
+                return
+
+    def shutdown(self) -> None:
+        """Wait for running jobs, then stop the workers."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Running a plan
+
+
+@dataclass
+class PlanReport:
+    """What a run did with each job."""
+
+    trained: dict[str, str] = field(default_factory=dict)
+    """Job id → the version it registered."""
+    skipped: dict[str, str] = field(default_factory=dict)
+    """Job id → the version already in the store from an earlier run."""
+    failed: dict[str, str] = field(default_factory=dict)
+    """Job id → why it failed (or which input failed)."""
+    summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """Every job has a version."""
+        return not self.failed
+
+
+def code_revision() -> str:
+    """The trainer's git commit, with ``-dirty`` when the work tree has changes; else "unknown"."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("-dirty" if dirty else "")
+
+
+def find_existing(store: Any, job: JobSpec) -> str | None:
+    """The ref of a version this job already produced (same plan, job and fingerprint), if any."""
+    kind = job.kind
+    goal = None if kind == "goal_inference" else job.goal
+    token: str | None = None
+    while True:
+        page = store.list_versions(env=job.env, kind=kind, goal=goal, limit=200, page_token=token)
+        for version in page.items:
+            plan = version.metadata.get("plan", {})
+            if plan.get("fingerprint") == job.fingerprint and plan.get("name") == job.plan \
+                    and not version.deprecated:
+                return str(version.ref)
+        token = page.next_token
+        if token is None:
+            return None
+
+
+def register_environment(store: Any, env_name: str, actor: str) -> None:
+    """Declare the environment with its default interface, unless it is already declared."""
+    from policy_store.errors import NotFoundError
+    from trainer import envs
+
+    try:
+        store.get_environment(env_name)
+        return
+    except NotFoundError:
+        pass
+    spec = envs.make(env_name).spec().as_dict()
+    store.register_environment(spec["name"], spec["observation_shapes"], spec["action_count"],
+                               spec["goals"], spec["options"], actor=actor)
+
+
+ProgressHook = Callable[[str, str, dict[str, Any]], None]
+"""(job id, event: skipped | started | progress | finished | failed, details)."""
+
+
+def run_plan(
+    plan: Plan,
+    *,
+    database_url: str,
+    artifact_root: str | None,
+    executor: Executor,
+    out_dir: str | Path,
+    actor: str = "trainer",
+    on_event: ProgressHook | None = None,
+) -> PlanReport:
+    """Run every job of ``plan`` whose result is not in the store yet, inputs before their users."""
+    from policy_store.store import PolicyStore
+
+    notify: ProgressHook = on_event or (lambda job_id, event, details: None)
+    report = PlanReport()
+    store = PolicyStore.open(database_url, artifact_root)
+    try:
+        register_environment(store, plan.env, actor)
+        done: dict[str, str] = {}
+        for job in plan.jobs:
+            ref = find_existing(store, job)
+            if ref is not None:
+                done[job.id] = ref
+                report.skipped[job.id] = ref
+                notify(job.id, "skipped", {"ref": ref})
+    finally:
+        store.close()
+
+    base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias)
+    pending = [j for j in plan.jobs if j.id not in done]
+    running: dict[Future[dict[str, Any]], JobSpec] = {}
+    try:
+        while pending or running:
+            for job in list(pending):
+                deps = plan.depends.get(job.id, ())
+                if any(d in report.failed for d in deps):
+                    pending.remove(job)
+                    failed_inputs = ", ".join(d for d in deps if d in report.failed)
+                    report.failed[job.id] = f"an input failed: {failed_inputs}"
+                    notify(job.id, "failed", {"error": report.failed[job.id]})
+                elif all(d in done for d in deps):
+                    pending.remove(job)
+                    inputs = {plan.job(d).goal: done[d] for d in deps}
+                    notify(job.id, "started", {"episodes": job.episodes})
+                    running[executor.submit(job, replace(base, inputs=inputs))] = job
+            if not running:
+                continue
+            finished, _ = wait(list(running), timeout=0.25, return_when=FIRST_COMPLETED)
+            for job_id, stats in executor.poll_progress():
+                notify(job_id, "progress", stats)
+            for future in finished:
+                job = running.pop(future)
+                try:
+                    outcome = future.result()
+                except Exception as exc:
+                    report.failed[job.id] = f"{type(exc).__name__}: {exc}"
+                    notify(job.id, "failed", {"error": report.failed[job.id]})
+                    continue
+                done[job.id] = outcome["ref"]
+                report.trained[job.id] = outcome["ref"]
+                report.summaries[job.id] = outcome["summary"]
+                notify(job.id, "finished", outcome)
+    finally:
+        executor.shutdown()
+    return report
+
+
+def default_workers() -> int:
+    """One job per core."""
+    return max(1, os.cpu_count() or 1)
