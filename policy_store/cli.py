@@ -391,3 +391,47 @@ def main(argv: list[str] | None = None) -> Callable[[], None] | None:  # pragma:
     """Run only the store's commands (``python -m policy_store.cli``)."""
     app(argv if argv is not None else sys.argv[1:])
     return None
+
+
+token_app = typer.Typer(help="API tokens: create (shown once), list, revoke.", no_args_is_help=True)
+
+
+@token_app.command("create")
+def token_create(
+    name: Annotated[str, typer.Argument(help="A name for the token (who or what uses it).")],
+    scope: Annotated[list[str], typer.Option("--scope", help="infer | read | write | admin (repeatable).")],
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    by: ActorOpt = None,
+) -> None:
+    """Create a token; its secret is printed once and never stored."""
+    with _store(database_url, artifact_root) as store:
+        token, secret = store.create_token(name, scope, actor=_actor(by))
+    typer.echo(secret)
+    typer.echo(f"token {token.name} with scopes {', '.join(token.scopes)}: the secret above is shown "
+               "only now", err=True)
+
+
+@token_app.command("list")
+def token_list(database_url: DatabaseOpt = None, artifact_root: ArtifactOpt = None,
+               as_json: JsonOpt = False) -> None:
+    """List tokens (never their secrets)."""
+    with _store(database_url, artifact_root) as store:
+        tokens = store.list_tokens()
+    if as_json:
+        _print_json(tokens)
+        return
+    for t in tokens:
+        state = "revoked" if t.revoked else "active"
+        typer.echo(f"{t.name:<20} {','.join(t.scopes):<24} {state:<8} {t.created_by} "
+                   f"{t.created_at:%Y-%m-%d %H:%M}")
+
+
+@token_app.command("revoke")
+def token_revoke(name: Annotated[str, typer.Argument(help="The token's name.")],
+                 database_url: DatabaseOpt = None, artifact_root: ArtifactOpt = None,
+                 by: ActorOpt = None) -> None:
+    """Revoke a token: it stops working at once."""
+    with _store(database_url, artifact_root) as store:
+        store.revoke_token(name, actor=_actor(by))
+    typer.echo(f"revoked {name}")

@@ -182,3 +182,28 @@ class Page(Generic[T]):
 
     items: tuple[T, ...]
     next_token: str | None
+
+
+SCOPES = ("infer", "read", "write", "admin")
+"""Token scopes: ``infer`` the per-step endpoints, ``read`` registry reads, ``write`` uploads,
+deprecations and alias moves, ``admin`` tokens and environments. ``write`` includes ``read``;
+``admin`` includes every other scope."""
+
+IMPLIED_SCOPES = {"infer": {"infer"}, "read": {"read"}, "write": {"write", "read"},
+                  "admin": set(SCOPES)}
+
+
+@dataclass(frozen=True)
+class Token:
+    """An API token's public record (the secret itself is never stored)."""
+
+    id: int
+    name: str
+    scopes: tuple[str, ...]
+    created_at: datetime
+    created_by: str
+    revoked: bool = False
+
+    def allows(self, scope: str) -> bool:
+        """Whether this token grants ``scope`` (directly or by implication)."""
+        return not self.revoked and any(scope in IMPLIED_SCOPES[s] for s in self.scopes)

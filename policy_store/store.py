@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import base64
 import functools
+import hashlib
+import hmac
 import random
+import secrets
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -37,6 +40,7 @@ from policy_store.artifacts import (
 from policy_store.config import StoreSettings
 from policy_store.entities import (
     JOINT_GOAL_SEPARATOR,
+    SCOPES,
     Alias,
     AuditEvent,
     Environment,
@@ -44,6 +48,7 @@ from policy_store.entities import (
     PolicyId,
     PolicyKind,
     PolicyVersion,
+    Token,
     VersionRef,
     check_name,
     parse_ref,
@@ -64,6 +69,7 @@ from policy_store.models import (
     EnvironmentRow,
     LineageRow,
     PolicyRow,
+    TokenRow,
     VersionRow,
 )
 from policy_store.networks import NetworkSpec, check_against_environment, parse_spec
@@ -73,6 +79,7 @@ R = TypeVar("R")
 REGISTER_RETRIES = 20
 MAX_PAGE = 1000
 VIEWS = ("task", "interaction", "goal_inference")
+TOKEN_PREFIX = "cx_"
 
 
 def _now() -> datetime:
@@ -658,6 +665,59 @@ class PolicyStore:
         return VerifyReport(len(versions), tuple(problems), orphans)
 
 
+    # -- tokens ------------------------------------------------------------------------------
+
+    @_domain_errors
+    def create_token(self, name: str, scopes: Sequence[str], *, actor: str) -> tuple[Token, str]:
+        """A new random token with ``scopes``; returns its record and the secret, shown only now."""
+        check_name(name, "token name")
+        wanted = tuple(dict.fromkeys(scopes))
+        if not wanted or any(sc not in SCOPES for sc in wanted):
+            raise InvalidInputError(f"scopes must be a non-empty subset of {', '.join(SCOPES)}", "scopes")
+        secret = TOKEN_PREFIX + secrets.token_urlsafe(32)
+        with db.transaction(self._engine, write=True) as s:
+            if s.scalar(select(TokenRow).where(TokenRow.name == name)) is not None:
+                raise AlreadyExistsError(f"a token named {name!r} exists")
+            row = TokenRow(name=name, token_hash=_token_hash(secret), scopes=list(wanted),
+                           created_at=_now(), created_by=actor)
+            s.add(row)
+            s.flush()
+            _audit(s, actor, "token.create", f"token:{name}", details={"scopes": list(wanted)})
+            return _token(row), secret
+
+    @_domain_errors
+    def list_tokens(self) -> list[Token]:
+        """Every token's public record, revoked ones included."""
+        with db.transaction(self._engine, write=False) as s:
+            return [_token(r) for r in s.scalars(select(TokenRow).order_by(TokenRow.id))]
+
+    @_domain_errors
+    def revoke_token(self, name: str, *, actor: str) -> Token:
+        """Revoke a token by name; it stops authenticating at once."""
+        with db.transaction(self._engine, write=True) as s:
+            row = s.scalar(select(TokenRow).where(TokenRow.name == name))
+            if row is None:
+                raise NotFoundError(f"no token named {name!r}")
+            if row.revoked_at is None:
+                row.revoked_at = _now()
+                _audit(s, actor, "token.revoke", f"token:{name}")
+            s.flush()
+            return _token(row)
+
+    @_domain_errors
+    def authenticate(self, secret: str) -> Token | None:
+        """The live token whose secret this is, or None — never saying which part failed."""
+        if not isinstance(secret, str) or not secret.startswith(TOKEN_PREFIX) or len(secret) > 256:
+            return None
+        digest = _token_hash(secret)
+        with db.transaction(self._engine, write=False) as s:
+            row = s.scalar(select(TokenRow).where(TokenRow.token_hash == digest))
+            # The lookup is by hash; compare_digest keeps the final check constant-time.
+            if row is None or not hmac.compare_digest(row.token_hash, digest) or row.revoked_at:
+                return None
+            return _token(row)
+
+
 # -- helpers (module-private; each works inside a caller's transaction) ------------------------
 
 
@@ -793,6 +853,16 @@ def _audit(
 ) -> None:
     s.add(AuditRow(at=_now(), actor=actor, action=action, subject=subject,
                    from_version=from_version, to_version=to_version, details=details or {}))
+
+
+def _token_hash(secret: str) -> str:
+    # Tokens carry 256 random bits: a plain SHA-256 cannot be brute-forced, no slow KDF needed.
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def _token(row: TokenRow) -> Token:
+    return Token(row.id, row.name, tuple(row.scopes), _utc(row.created_at), row.created_by,
+                 row.revoked_at is not None)
 
 
 def _environment(row: EnvironmentRow) -> Environment:

@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from policy_store.cli import app as store_app
+from policy_store.cli import token_app
 from trainer.cli import env_app, train_plan
 
 app = typer.Typer(
@@ -19,6 +20,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(store_app, name="store")
+app.add_typer(token_app, name="token")
 app.add_typer(env_app, name="env")
 app.command("train")(train_plan)
 

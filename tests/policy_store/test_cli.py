@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from policy_store import db
 from service.cli import app
 from tests.policy_store.helpers import TOY_ENV, toy_spec, toy_weights
 
@@ -35,7 +36,7 @@ def _files(tmp_path: Path, kind: str = "task", seed: int = 0) -> list[str]:
 
 
 def test_operator_workflow(cli, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    assert "schema empty -> 0001" in cli("upgrade")
+    assert f"schema empty -> {db.head_revision()}" in cli("upgrade")
     (tmp_path / "env.json").write_text(json.dumps(TOY_ENV))
     assert "registered environment toy (3 goals)" in cli("envs", "register", "--from-json",
                                                          str(tmp_path / "env.json"))

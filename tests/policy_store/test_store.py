@@ -222,3 +222,29 @@ def test_a_policy_packaged_as_the_docs_say_registers_and_loads_back(
     loaded = store.load(v.ref).build_module()
     x = torch.randn(3, 2, 3, 3)
     torch.testing.assert_close(loaded(x)["policy"], net(x)["policy"])
+
+
+def test_tokens_are_random_hashed_scoped_and_revocable(store: PolicyStore) -> None:
+    from policy_store.errors import AlreadyExistsError as Exists
+
+    token, secret = store.create_token("ci-bot", ["write"], actor="admin")
+    other, secret2 = store.create_token("robot", ["infer"], actor="admin")
+    assert secret.startswith("cx_") and len(secret) > 40 and secret != secret2
+    assert store.authenticate(secret) == token
+    assert token.allows("read") and token.allows("write") and not token.allows("admin")
+    assert other.allows("infer") and not other.allows("read")
+    assert store.authenticate(secret + "x") is None and store.authenticate("garbage") is None
+    # Only the hash is stored: the secret appears nowhere in the tokens table.
+    from sqlalchemy import text
+
+    with store._engine.connect() as conn:
+        rows = [tuple(r) for r in conn.execute(text("SELECT * FROM tokens"))]
+    assert all(secret not in str(r) for r in rows)
+    store.revoke_token("ci-bot", actor="admin")
+    assert store.authenticate(secret) is None
+    assert [t.revoked for t in store.list_tokens()] == [True, False]
+    with pytest.raises(Exists):
+        store.create_token("robot", ["read"], actor="admin")
+    with pytest.raises(InvalidInputError, match="scopes"):
+        store.create_token("x", ["root"], actor="admin")
+    assert [e.action for e in store.audit(action="token.revoke").items] == ["token.revoke"]
