@@ -400,8 +400,9 @@ def train(
     torch.set_num_threads(config.torch_threads)
     try:
         module = init_network(parsed, seed)
+        # foreach: one kernel per step over all parameters instead of a Python loop over them.
         optimizer = torch.optim.Adam(module.parameters(), lr=config.learning_rate, eps=1e-5,
-                                     weight_decay=config.weight_decay)
+                                     weight_decay=config.weight_decay, foreach=True)
         generator = torch.Generator().manual_seed(seed)
         fast = FastNetwork.from_module(parsed, module)  # views: they follow the optimiser's steps
         runner = _Runner(env, seed)
