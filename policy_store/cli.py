@@ -8,13 +8,12 @@ import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, is_dataclass
-from datetime import datetime
-from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+
+from policy_store.entities import jsonable
 
 if TYPE_CHECKING:
     from policy_store.store import PolicyStore
@@ -73,22 +72,8 @@ def _store(database_url: str | None, artifact_root: str | None, check: bool = Tr
             store.close()
 
 
-def _jsonable(value: Any) -> Any:
-    if is_dataclass(value) and not isinstance(value, type):
-        return _jsonable(asdict(value))
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, datetime):
-        return value.isoformat()
-    if isinstance(value, Enum):
-        return value.value
-    return value
-
-
 def _print_json(value: Any) -> None:
-    typer.echo(json.dumps(_jsonable(value), indent=2))
+    typer.echo(json.dumps(jsonable(value), indent=2))
 
 
 def _read_json(path: Path, what: str) -> Any:
@@ -218,7 +203,7 @@ def show(
         if v.deprecated:
             typer.echo(f"  deprecated   {v.deprecated_at} {v.deprecation_reason or ''}".rstrip())
         typer.echo(f"  spec         {json.dumps(v.spec)}")
-        typer.echo(f"  metadata     {json.dumps(_jsonable(v.metadata))[:2000]}")
+        typer.echo(f"  metadata     {json.dumps(jsonable(v.metadata))[:2000]}")
 
 
 @app.command()

@@ -7,7 +7,7 @@ changes nothing in the store.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, is_dataclass
 from datetime import datetime
 from enum import StrEnum
 from typing import Any, Generic, TypeVar
@@ -207,3 +207,18 @@ class Token:
     def allows(self, scope: str) -> bool:
         """Whether this token grants ``scope`` (directly or by implication)."""
         return not self.revoked and any(scope in IMPLIED_SCOPES[s] for s in self.scopes)
+
+
+def jsonable(value: Any) -> Any:
+    """Entities (and what they hold) as JSON-ready values: dicts, lists, ISO timestamps."""
+    if is_dataclass(value) and not isinstance(value, type):
+        return jsonable(asdict(value))
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, datetime):
+        return value.isoformat()
+    if isinstance(value, StrEnum):
+        return value.value
+    return value

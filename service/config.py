@@ -21,3 +21,10 @@ class ServiceSettings(BaseSettings):
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="Largest request body.")
     torch_threads: int = Field(default=1, ge=1, le=64,
                                description="Intra-op threads; 1 is fastest for small nets under load.")
+    require_infer_token: bool | None = Field(
+        default=None, description="Whether /v1/act needs a token with the infer scope; default: "
+                                  "yes when binding to a non-loopback address.")
+    token_cache_s: float = Field(default=1.0, ge=0, le=60,
+                                 description="How long the per-step path trusts a checked token.")
+    max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1024,
+                                  description="Largest policy upload.")

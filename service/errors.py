@@ -42,6 +42,30 @@ class NotServableError(ServiceError):
     title = "Not servable"
 
 
+class UnauthorizedError(ServiceError):
+    """No token, or one that is not valid (never saying which)."""
+
+    status = 401
+    grpc_code = "UNAUTHENTICATED"
+    title = "Unauthorized"
+
+
+class ForbiddenError(ServiceError):
+    """A valid token without the scope the call needs."""
+
+    status = 403
+    grpc_code = "PERMISSION_DENIED"
+    title = "Forbidden"
+
+
+class ConflictError(ServiceError):
+    """The state moved: a compare-and-set lost, or the name is taken."""
+
+    status = 409
+    grpc_code = "ABORTED"
+    title = "Conflict"
+
+
 class PayloadTooLargeError(ServiceError):
     """The request body is over the configured limit."""
 
@@ -67,6 +91,8 @@ def from_store_error(exc: store_errors.StoreError, field: str | None = None) -> 
         return NotFoundError(message, field)
     if isinstance(exc, store_errors.DeprecatedVersionError):
         return NotServableError(message, field)
+    if isinstance(exc, store_errors.ConflictError | store_errors.AlreadyExistsError):
+        return ConflictError(message, field)
     if isinstance(exc, store_errors.StoreUnavailableError | store_errors.StoreNotMigratedError):
         return UnavailableError(message)
     if isinstance(exc, store_errors.ArtifactIntegrityError):

@@ -53,7 +53,9 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
     torch.set_num_threads(settings.torch_threads)
     engine = Engine(store, settings)
     engine.start()
-    app = create_app(engine, settings)
+    # Secure by default: off loopback, even the per-step endpoints need an infer token.
+    loopback = options.rest_host in ("127.0.0.1", "localhost", "::1") or options.rest_host.startswith("127.")
+    app = create_app(engine, settings, require_infer_token=not loopback)
     config = uvicorn.Config(app, host=options.rest_host, port=options.rest_port,
                             log_level=options.log_level, access_log=False,
                             timeout_graceful_shutdown=int(max(1, options.grace_s)),

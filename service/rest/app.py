@@ -24,7 +24,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, PayloadTooLargeError, ServiceError
+from service.rest.auth import Authenticator
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
+from service.rest.registry import registry_router
 
 PROBLEM = "application/problem+json"
 M = TypeVar("M", bound=BaseModel)
@@ -45,8 +47,11 @@ def problem(status: int, title: str, detail: str, field: str | None = None) -> R
 
 
 def service_problem(exc: ServiceError) -> Response:
-    """The problem response for a service error."""
-    return problem(exc.status, exc.title, exc.message, exc.field)
+    """The problem response for a service error (401s say how to authenticate)."""
+    response = problem(exc.status, exc.title, exc.message, exc.field)
+    if exc.status == 401:
+        response.headers["www-authenticate"] = 'Bearer realm="coexist"'
+    return response
 
 
 def _field_of(loc: tuple[Any, ...]) -> str:
@@ -95,9 +100,17 @@ class _EngineCollector(Collector):
                                 value=1.0 if s.store_reachable else 0.0)
 
 
-def create_app(engine: Engine, settings: ServiceSettings | None = None) -> FastAPI:
-    """The FastAPI application over ``engine``."""
+def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
+               require_infer_token: bool = False) -> FastAPI:
+    """The FastAPI application over ``engine`` (and its store, for the registry routes).
+
+    ``require_infer_token`` applies when the settings leave it unset (``serve`` decides it from
+    the address it binds to).
+    """
     settings = settings or engine.settings
+    if settings.require_infer_token is not None:
+        require_infer_token = settings.require_infer_token
+    auth = Authenticator(engine.store, require_infer=require_infer_token, cache_s=settings.token_cache_s)
     app = FastAPI(
         title="coexist",
         version="0.1.0",
@@ -114,7 +127,8 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None) -> FastA
     registry.register(_EngineCollector(engine))
     app.state.metrics_registry = registry
     problem_responses: dict[int | str, dict[str, Any]] = {
-        code: {"model": Problem, "content": {PROBLEM: {}}} for code in (400, 404, 409, 413, 422, 503)
+        code: {"model": Problem, "content": {PROBLEM: {}}}
+        for code in (400, 401, 403, 404, 409, 413, 422, 503)
     }
 
     async def read_model(request: Request, model: type[M]) -> M:
@@ -147,11 +161,13 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None) -> FastA
         return run
 
     async def _act(request: Request) -> Response:
+        auth.require(request, "infer")
         body = await read_model(request, ActRequestIn)
         answer = engine.act(body.to_request())
         return Response(orjson.dumps(answer.to_dict()), media_type="application/json")
 
     async def _act_batch(request: Request) -> Response:
+        auth.require(request, "infer")
         body = await read_model(request, ActBatchIn)
         if len(body.requests) > settings.max_batch:
             raise InvalidRequestError(
@@ -178,6 +194,8 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None) -> FastA
     async def act_batch(request: Request) -> Response:
         """A bad item makes the whole batch a 4xx naming its index (``requests[i]...``)."""
         return await batch_run(request)
+
+    app.include_router(registry_router(engine.store, auth, settings.max_upload_bytes))
 
     @app.get("/healthz", summary="Liveness")
     async def healthz() -> dict[str, str]:

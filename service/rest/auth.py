@@ -1,0 +1,63 @@
+"""Bearer tokens with scopes for the REST API (``infer``, ``read``, ``write``, ``admin``).
+
+Write and admin routes always need a token; ``infer`` needs one when the service is configured
+so (by default: when it binds to a non-loopback address). Tokens are checked against the store's
+hashes; the per-step path caches a positive check for ``token_cache_s`` (1 s) so it costs no
+query per step — registry routes always ask the store, so a revocation takes effect at once there
+and within that second on the per-step path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+
+from fastapi import Request
+
+from policy_store.entities import Token
+from policy_store.errors import StoreError
+from policy_store.store import PolicyStore
+from service.errors import ForbiddenError, UnauthorizedError, from_store_error
+
+BAD_TOKEN = "a valid bearer token is required"
+
+
+class Authenticator:
+    """Checks ``Authorization: Bearer ...`` headers for a scope."""
+
+    def __init__(self, store: PolicyStore, *, require_infer: bool, cache_s: float = 1.0) -> None:
+        self.store, self.require_infer, self.cache_s = store, require_infer, cache_s
+        self._cache: dict[str, tuple[Token, float]] = {}
+
+    def _token(self, request: Request, cached: bool) -> Token:
+        header = request.headers.get("authorization", "")
+        scheme, _, secret = header.partition(" ")
+        if scheme.lower() != "bearer" or not secret.strip():
+            raise UnauthorizedError(BAD_TOKEN)
+        secret = secret.strip()
+        key = hashlib.sha256(secret.encode()).hexdigest()
+        if cached:
+            hit = self._cache.get(key)
+            if hit is not None and hit[1] > time.monotonic():
+                return hit[0]
+        try:
+            token = self.store.authenticate(secret)
+        except StoreError as exc:
+            raise from_store_error(exc) from None
+        if token is None:
+            self._cache.pop(key, None)
+            raise UnauthorizedError(BAD_TOKEN)
+        if cached:
+            if len(self._cache) > 10_000:
+                self._cache.clear()
+            self._cache[key] = (token, time.monotonic() + self.cache_s)
+        return token
+
+    def require(self, request: Request, scope: str) -> Token | None:
+        """The caller's token if it grants ``scope``; 401 without a valid one, 403 without the scope."""
+        if scope == "infer" and not self.require_infer:
+            return None
+        token = self._token(request, cached=scope == "infer")
+        if not token.allows(scope):
+            raise ForbiddenError(f"this token lacks the {scope!r} scope")
+        return token

@@ -1,0 +1,264 @@
+"""The registry API: environments, policies, versions (upload, download, deprecate), aliases
+(compare-and-set), the audit trail and tokens — every change audited, every route scoped.
+
+A thin adapter over :class:`policy_store.store.PolicyStore`: it parses, checks the token's scope,
+calls the store, and encodes; the store's domain errors map once to HTTP statuses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+from collections.abc import Iterator
+from typing import Any
+
+import orjson
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import Response
+from starlette.datastructures import UploadFile
+
+from policy_store.entities import PolicyVersion, jsonable
+from policy_store.errors import StoreError
+from policy_store.store import PolicyStore
+from service.errors import InvalidRequestError, PayloadTooLargeError, from_store_error
+from service.rest.auth import Authenticator
+
+UPLOAD_FIELDS = {"env", "kind", "goal", "weights", "spec", "metadata", "trained_against", "alias",
+                 "idempotent", "expected_sha256"}
+
+
+def _json(value: Any, status: int = 200) -> Response:
+    return Response(orjson.dumps(jsonable(value)), status_code=status, media_type="application/json")
+
+
+def version_json(v: PolicyVersion) -> dict[str, Any]:
+    """A version as the API shows it: its ref and policy name besides every recorded field."""
+    out: dict[str, Any] = jsonable(v)
+    out["ref"], out["policy"] = v.ref, v.policy.name
+    return out
+
+
+@contextlib.contextmanager
+def _store_call(field: str | None = None) -> Iterator[None]:
+    try:
+        yield
+    except StoreError as exc:
+        raise from_store_error(exc, field) from None
+
+
+def _actor(token: Any) -> str:
+    return f"token:{token.name}" if token is not None else "anonymous"
+
+
+def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: int) -> APIRouter:
+    """The routes, bound to one store and authenticator."""
+    api = APIRouter(prefix="/v1", tags=["registry"])
+
+    @api.get("/environments", summary="List environments")
+    def list_environments(request: Request) -> Response:
+        auth.require(request, "read")
+        with _store_call():
+            return _json({"items": store.list_environments()})
+
+    @api.get("/environments/{name}", summary="One environment")
+    def get_environment(request: Request, name: str) -> Response:
+        auth.require(request, "read")
+        with _store_call("name"):
+            return _json(store.get_environment(name))
+
+    @api.post("/environments", summary="Declare an environment (admin)", status_code=201)
+    async def register_environment(request: Request) -> Response:
+        token = auth.require(request, "admin")
+        body = await _json_body(request)
+        with _store_call():
+            env = store.register_environment(
+                body.get("name", ""), body.get("observation_shapes", {}), body.get("action_count", 0),
+                body.get("goals", []), body.get("options", {}), actor=_actor(token))
+        return _json(env, 201)
+
+    @api.get("/policies", summary="List policies")
+    def list_policies(request: Request, env: str | None = None, kind: str | None = None) -> Response:
+        auth.require(request, "read")
+        with _store_call():
+            return _json({"items": [p.name for p in store.list_policies(env=env, kind=kind)]})
+
+    @api.get("/versions", summary="List versions, filtered and paginated")
+    def list_versions(
+        request: Request, env: str | None = None, kind: str | None = None, goal: str | None = None,
+        registered_by: str | None = None, include_deprecated: bool = True,
+        limit: int = Query(50, ge=1, le=1000), page_token: str | None = None,
+    ) -> Response:
+        auth.require(request, "read")
+        with _store_call():
+            page = store.list_versions(env=env, kind=kind, goal=goal, registered_by=registered_by,
+                                       include_deprecated=include_deprecated, limit=limit,
+                                       page_token=page_token)
+        return _json({"items": [version_json(v) for v in page.items], "next_token": page.next_token})
+
+    @api.get("/versions/{ref:path}/artifact", summary="Download a version's safetensors weights")
+    def download(request: Request, ref: str) -> Response:
+        auth.require(request, "read")
+        with _store_call("ref"):
+            version = store.get_version(ref)
+            data = store.artifacts.get(version.digest)
+        return Response(data, media_type="application/octet-stream", headers={
+            "etag": f'"{version.digest}"', "x-coexist-sha256": version.digest,
+            "content-disposition": f'attachment; filename="{version.ref.replace("/", "_")}.safetensors"'})
+
+    @api.post("/versions/{ref:path}/deprecate", summary="Deprecate a version (write)")
+    async def deprecate(request: Request, ref: str) -> Response:
+        token = auth.require(request, "write")
+        body = await _json_body(request, allow_empty=True)
+        with _store_call("ref"):
+            return _json(version_json(store.deprecate(ref, actor=_actor(token),
+                                                      reason=str(body.get("reason", "")))))
+
+    @api.get("/versions/{ref:path}", summary="One version: metadata, metrics, lineage, digest")
+    def get_version(request: Request, ref: str) -> Response:
+        auth.require(request, "read")
+        with _store_call("ref"):
+            return _json(version_json(store.get_version(ref)))
+
+    @api.post("/versions", summary="Upload a new version (write; multipart)", status_code=201)
+    async def upload(request: Request) -> Response:
+        token = auth.require(request, "write")
+        declared = request.headers.get("content-length")
+        if declared is None or not declared.isdigit():
+            raise InvalidRequestError("an upload needs a Content-Length", "weights")
+        if int(declared) > max_upload_bytes:
+            raise PayloadTooLargeError(f"the upload has {declared} bytes; the limit is {max_upload_bytes}")
+        form = await request.form(max_files=2, max_fields=64, max_part_size=max_upload_bytes)
+        unknown = sorted(set(form.keys()) - UPLOAD_FIELDS)
+        if unknown:
+            raise InvalidRequestError(f"unknown upload field(s) {unknown}", unknown[0])
+        weights = await _file_bytes(form.get("weights"), "weights")
+        spec = _json_field(await _text(form.get("spec"), "spec"), "spec")
+        metadata = _json_field(await _text(form.get("metadata"), "metadata", "{}"), "metadata")
+        if not isinstance(metadata, dict):
+            raise InvalidRequestError("metadata must be a JSON object", "metadata")
+        expected = form.get("expected_sha256")
+        if isinstance(expected, str) and expected and hashlib.sha256(weights).hexdigest() != expected.lower():
+            raise InvalidRequestError("the weights' SHA-256 differs from expected_sha256: the upload "
+                                      "was damaged or is not the file meant", "expected_sha256")
+        with _store_call():
+            version = store.register(
+                str(form.get("env", "")), str(form.get("kind", "")), str(form.get("goal", "")),
+                weights, spec, actor=_actor(token), metadata=metadata,
+                trained_against=[str(x) for x in form.getlist("trained_against")],
+                aliases=[str(x) for x in form.getlist("alias")],
+                idempotent=str(form.get("idempotent", "")).lower() in ("1", "true", "yes"))
+        return _json(version_json(version), 201)
+
+    @api.get("/policies/{policy:path}/aliases", summary="A policy's aliases")
+    def list_aliases(request: Request, policy: str) -> Response:
+        auth.require(request, "read")
+        with _store_call("policy"):
+            return _json({"items": store.list_aliases(policy)})
+
+    @api.get("/policies/{policy:path}/aliases/{alias}/history", summary="Every move of an alias")
+    def alias_history(request: Request, policy: str, alias: str,
+                      limit: int = Query(100, ge=1, le=1000), page_token: str | None = None) -> Response:
+        auth.require(request, "read")
+        with _store_call("policy"):
+            page = store.audit(subject_prefix=f"{policy}:{alias}", limit=limit, page_token=page_token)
+        items = [e for e in page.items if e.subject == f"{policy}:{alias}"]
+        return _json({"items": items, "next_token": page.next_token})
+
+    @api.put("/policies/{policy:path}/aliases/{alias}", summary="Set or move an alias (write; CAS)")
+    async def set_alias(request: Request, policy: str, alias: str) -> Response:
+        token = auth.require(request, "write")
+        body = await _json_body(request)
+        version, expected = body.get("version"), body.get("expected_version")
+        if isinstance(version, bool) or not isinstance(version, int):
+            raise InvalidRequestError("version must be a version number", "version")
+        if expected is not None and (isinstance(expected, bool) or not isinstance(expected, int)):
+            raise InvalidRequestError("expected_version must be a version number (0: absent)",
+                                      "expected_version")
+        with _store_call("version"):
+            return _json(store.set_alias(policy, alias, version, actor=_actor(token),
+                                         expected_version=expected))
+
+    @api.delete("/policies/{policy:path}/aliases/{alias}", summary="Delete an alias (write; CAS)",
+                status_code=204)
+    def delete_alias(request: Request, policy: str, alias: str,
+                     expected_version: int | None = None) -> Response:
+        token = auth.require(request, "write")
+        with _store_call("alias"):
+            store.delete_alias(policy, alias, actor=_actor(token), expected_version=expected_version)
+        return Response(status_code=204)
+
+    @api.get("/audit", summary="The audit trail, filtered")
+    def audit(request: Request, subject: str | None = None, action: str | None = None,
+              actor: str | None = None, limit: int = Query(100, ge=1, le=1000),
+              page_token: str | None = None) -> Response:
+        auth.require(request, "read")
+        with _store_call():
+            page = store.audit(subject_prefix=subject, action=action, actor=actor, limit=limit,
+                               page_token=page_token)
+        return _json({"items": page.items, "next_token": page.next_token})
+
+    @api.get("/tokens", summary="List tokens (admin; never their secrets)")
+    def list_tokens(request: Request) -> Response:
+        auth.require(request, "admin")
+        with _store_call():
+            return _json({"items": store.list_tokens()})
+
+    @api.post("/tokens", summary="Create a token (admin); the secret is in this answer only",
+              status_code=201)
+    async def create_token(request: Request) -> Response:
+        token = auth.require(request, "admin")
+        body = await _json_body(request)
+        scopes = body.get("scopes")
+        if not isinstance(scopes, list):
+            raise InvalidRequestError("scopes must be a list", "scopes")
+        with _store_call():
+            created, secret = store.create_token(str(body.get("name", "")), scopes, actor=_actor(token))
+        return _json({"token": secret, **jsonable(created)}, 201)
+
+    @api.delete("/tokens/{name}", summary="Revoke a token (admin)", status_code=204)
+    def revoke_token(request: Request, name: str) -> Response:
+        token = auth.require(request, "admin")
+        with _store_call("name"):
+            store.revoke_token(name, actor=_actor(token))
+        return Response(status_code=204)
+
+    return api
+
+
+async def _json_body(request: Request, allow_empty: bool = False) -> dict[str, Any]:
+    raw = await request.body()
+    if not raw and allow_empty:
+        return {}
+    try:
+        body = json.loads(raw)
+    except ValueError:
+        raise InvalidRequestError("the body must be a JSON object", "body") from None
+    if not isinstance(body, dict):
+        raise InvalidRequestError("the body must be a JSON object", "body")
+    return body
+
+
+async def _file_bytes(part: Any, field: str) -> bytes:
+    if isinstance(part, UploadFile):
+        return await part.read()
+    if isinstance(part, str) and part:
+        return part.encode("latin-1")
+    raise InvalidRequestError(f"{field} is required (a file part)", field)
+
+
+async def _text(part: Any, field: str, default: str | None = None) -> str:
+    if isinstance(part, UploadFile):
+        return (await part.read()).decode("utf-8", errors="replace")
+    if isinstance(part, str):
+        return part
+    if default is not None:
+        return default
+    raise InvalidRequestError(f"{field} is required", field)
+
+
+def _json_field(text: str, field: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError:
+        raise InvalidRequestError(f"{field} is not valid JSON", field) from None
