@@ -11,6 +11,7 @@ import typer
 
 from policy_store.cli import app as store_app
 from policy_store.cli import token_app
+from service.policies_cli import app as policies_app
 from trainer.cli import env_app, train_plan
 
 app = typer.Typer(
@@ -21,6 +22,7 @@ app = typer.Typer(
 )
 app.add_typer(store_app, name="store")
 app.add_typer(token_app, name="token")
+app.add_typer(policies_app, name="policies")
 app.add_typer(env_app, name="env")
 app.command("train")(train_plan)
 
