@@ -61,7 +61,8 @@ def test_operator_tour(served: tuple, tmp_path: Path, monkeypatch: pytest.Monkey
     (tmp_path / "spec.json").write_text(json.dumps(toy_spec()))
     remote = ["policies", "--url", base, "--token", secret]
     up = cli.invoke(app, [*remote, "upload", "toy", "task", "red",
-                          "--weights", str(tmp_path / "w.safetensors"), "--spec", str(tmp_path / "spec.json")])
+                          "--weights", str(tmp_path / "w.safetensors"),
+                          "--spec", str(tmp_path / "spec.json")])
     assert up.exit_code == 0, up.output
     assert up.output.startswith("registered toy/task/red@4")
     denied = cli.invoke(app, ["policies", "--url", base, "list"])  # no token: refused, one line
