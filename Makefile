@@ -37,9 +37,9 @@ PROTO_OUT ?= service/grpc/_generated
 proto: install
 	mkdir -p $(PROTO_OUT)/coexist/v1
 	$(BIN)/python -m grpc_tools.protoc -Iproto --python_out=$(PROTO_OUT) --grpc_python_out=$(PROTO_OUT) \
-		--pyi_out=$(PROTO_OUT) proto/coexist/v1/inference.proto
+		--pyi_out=$(PROTO_OUT) proto/coexist/v1/inference.proto proto/coexist/v1/registry.proto
 	sed -i 's/^from coexist\.v1 import/from service.grpc._generated.coexist.v1 import/' \
-		$(PROTO_OUT)/coexist/v1/inference_pb2_grpc.py
+		$(PROTO_OUT)/coexist/v1/inference_pb2_grpc.py $(PROTO_OUT)/coexist/v1/registry_pb2_grpc.py
 	touch $(PROTO_OUT)/__init__.py $(PROTO_OUT)/coexist/__init__.py $(PROTO_OUT)/coexist/v1/__init__.py
 
 clean:

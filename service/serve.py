@@ -22,6 +22,7 @@ from policy_store.store import PolicyStore
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.rest import create_app
+from service.rest.app import authenticator
 
 log = logging.getLogger("coexist.serve")
 
@@ -55,7 +56,8 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
     engine.start()
     # Secure by default: off loopback, even the per-step endpoints need an infer token.
     loopback = options.rest_host in ("127.0.0.1", "localhost", "::1") or options.rest_host.startswith("127.")
-    app = create_app(engine, settings, require_infer_token=not loopback)
+    auth = authenticator(engine, settings, require_infer_token=not loopback)
+    app = create_app(engine, settings, auth=auth)
     config = uvicorn.Config(app, host=options.rest_host, port=options.rest_port,
                             log_level=options.log_level, access_log=False,
                             timeout_graceful_shutdown=int(max(1, options.grace_s)),
@@ -66,7 +68,7 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
     if options.grpc_port is not None:
         grpc_mod = importlib.import_module("service.grpc.server")
         grpc_server = await grpc_mod.create_server(engine, options.grpc_host, options.grpc_port,
-                                                   max_message_bytes=settings.max_body_bytes)
+                                                   max_message_bytes=settings.max_body_bytes, auth=auth)
         await grpc_mod.start(grpc_server)
 
     stopping = asyncio.Event()

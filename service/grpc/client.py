@@ -248,13 +248,39 @@ def _stream_other(msg: Any, o: StreamAgent, name: str) -> None:
         _goal_probs(msg.goal_probs, o.goal_probs, f"{name}.goal_probs")
 
 
-class GrpcClient:
-    """Blocking calls to a coexist gRPC server at ``target`` (``host:port``)."""
+class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Adds ``authorization: Bearer <token>`` to every call's metadata."""
 
-    def __init__(self, target: str, *, timeout: float | None = 30.0,
+    def __init__(self, token: str) -> None:
+        self.entry = ("authorization", f"Bearer {token}")
+
+    def _details(self, details: Any) -> Any:
+        return _Details(details.method, details.timeout, [*(details.metadata or ()), self.entry],
+                        details.credentials, getattr(details, "wait_for_ready", None),
+                        getattr(details, "compression", None))
+
+    def intercept_unary_unary(self, continuation: Any, details: Any, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    def intercept_stream_stream(self, continuation: Any, details: Any, requests: Any) -> Any:
+        return continuation(self._details(details), requests)
+
+
+class _Details(grpc.ClientCallDetails):
+    def __init__(self, method: str, timeout: Any, metadata: Any, credentials: Any, wait_for_ready: Any,
+                 compression: Any) -> None:
+        self.method, self.timeout, self.metadata = method, timeout, metadata
+        self.credentials, self.wait_for_ready, self.compression = credentials, wait_for_ready, compression
+
+
+class GrpcClient:
+    """Blocking calls to a coexist gRPC server at ``target`` (``host:port``), with an optional token."""
+
+    def __init__(self, target: str, *, token: str | None = None, timeout: float | None = 30.0,
                  options: Sequence[tuple[str, Any]] = ()) -> None:
         self.channel = grpc.insecure_channel(target, options=list(options))
-        self._stub = pb_grpc.InferenceStub(self.channel)
+        channel = grpc.intercept_channel(self.channel, _BearerToken(token)) if token else self.channel
+        self._stub = pb_grpc.InferenceStub(channel)
         self.timeout = timeout
 
     def act(self, env: str, goal: str, observation: ArrayLike, others: Iterable[OtherAgent] = (),

@@ -30,9 +30,12 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
+from service.auth import Authenticator
 from service.engine import Engine, check_vector
 from service.errors import InvalidRequestError, ServiceError
+from service.grpc import registry
 from service.grpc._generated.coexist.v1 import inference_pb2 as pb
+from service.grpc.registry import authorization
 from service.schema import ActRequest, ActResponse, OtherAgent
 
 log = logging.getLogger("coexist.grpc")
@@ -221,12 +224,22 @@ async def _abort(context: grpc.aio.ServicerContext, exc: ServiceError) -> None:
 class InferenceServicer:
     """``coexist.v1.Inference``: each method parses, calls the engine, encodes."""
 
-    def __init__(self, engine: Engine, executor: ThreadPoolExecutor) -> None:
-        self.engine, self._executor = engine, executor
+    def __init__(self, engine: Engine, executor: ThreadPoolExecutor, auth: Authenticator | None = None
+                 ) -> None:
+        self.engine, self._executor, self.auth = engine, executor, auth
+
+    async def _authorize(self, context: grpc.aio.ServicerContext) -> None:
+        """The infer scope, when the service requires a token for it (as REST's /v1/act)."""
+        if self.auth is not None and self.auth.require_infer:
+            try:
+                self.auth.check(authorization(context), "infer")
+            except ServiceError as exc:
+                await _abort(context, exc)
 
 
     async def Act(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         """One control step."""
+        await self._authorize(context)
         if isinstance(request, _Malformed):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.error)
         try:
@@ -236,6 +249,7 @@ class InferenceServicer:
 
     async def ActBatch(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         """Many steps in order; a bad item fails the call, naming its index."""
+        await self._authorize(context)
         if isinstance(request, _Malformed):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.error)
         try:
@@ -246,6 +260,7 @@ class InferenceServicer:
 
     async def ActStream(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
         """One episode: read a step, answer it, until the caller closes its side."""
+        await self._authorize(context)
         episode: _Episode | None = None
         step = 0
         while True:
@@ -307,25 +322,34 @@ def _handlers(servicer: InferenceServicer) -> dict[str, grpc.RpcMethodHandler]:
     }
 
 
-async def create_server(engine: Engine, host: str, port: int, *, max_message_bytes: int
-                        ) -> grpc.aio.Server:
+async def create_server(engine: Engine, host: str, port: int, *, max_message_bytes: int,
+                        auth: Authenticator | None = None) -> grpc.aio.Server:
     """A server (not started) with Inference, health (SERVING) and reflection on ``host:port``.
+
+    With ``auth``, also the Registry service (reads and alias moves), and Inference calls need an
+    infer token when ``auth.require_infer`` says so.
 
     ``port`` 0 binds an ephemeral port; :func:`bound_port` tells which. A message over
     ``max_message_bytes`` is refused with RESOURCE_EXHAUSTED.
     """
     server = grpc.aio.server(options=[("grpc.max_receive_message_length", max_message_bytes)])
     executor = ThreadPoolExecutor(_BATCH_THREADS, thread_name_prefix="coexist-grpc")
-    handlers = _handlers(InferenceServicer(engine, executor))
+    handlers = _handlers(InferenceServicer(engine, executor, auth))
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     server.add_registered_method_handlers(SERVICE_NAME, handlers)
+    services = [SERVICE_NAME]
+    if auth is not None:
+        registry_handlers = registry.handlers(registry.RegistryServicer(engine.store, auth))
+        server.add_generic_rpc_handlers(
+            (grpc.method_handlers_generic_handler(registry.SERVICE_NAME, registry_handlers),))
+        services.append(registry.SERVICE_NAME)
 
     health = HealthServicer()
-    for name in ("", SERVICE_NAME):
+    for name in ("", *services):
         await health.set(name, health_pb2.HealthCheckResponse.SERVING)
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
     reflection.enable_server_reflection(
-        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+        (*services, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
          reflection.SERVICE_NAME), server)
 
     address = f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"

@@ -21,10 +21,10 @@ from prometheus_client.registry import Collector
 from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.auth import Authenticator
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, PayloadTooLargeError, ServiceError
-from service.rest.auth import Authenticator
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
 from service.rest.registry import registry_router
 
@@ -100,17 +100,22 @@ class _EngineCollector(Collector):
                                 value=1.0 if s.store_reachable else 0.0)
 
 
+def authenticator(engine: Engine, settings: ServiceSettings, require_infer_token: bool) -> Authenticator:
+    """The token checker both protocols share; the settings' choice overrides the default."""
+    if settings.require_infer_token is not None:
+        require_infer_token = settings.require_infer_token
+    return Authenticator(engine.store, require_infer=require_infer_token, cache_s=settings.token_cache_s)
+
+
 def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
-               require_infer_token: bool = False) -> FastAPI:
+               require_infer_token: bool = False, auth: Authenticator | None = None) -> FastAPI:
     """The FastAPI application over ``engine`` (and its store, for the registry routes).
 
     ``require_infer_token`` applies when the settings leave it unset (``serve`` decides it from
-    the address it binds to).
+    the address it binds to); ``auth``, when given, is used as is (shared with gRPC).
     """
     settings = settings or engine.settings
-    if settings.require_infer_token is not None:
-        require_infer_token = settings.require_infer_token
-    auth = Authenticator(engine.store, require_infer=require_infer_token, cache_s=settings.token_cache_s)
+    auth = auth or authenticator(engine, settings, require_infer_token)
     app = FastAPI(
         title="coexist",
         version="0.1.0",

@@ -21,8 +21,8 @@ from starlette.datastructures import UploadFile
 from policy_store.entities import PolicyVersion, jsonable
 from policy_store.errors import StoreError
 from policy_store.store import PolicyStore
+from service.auth import Authenticator
 from service.errors import InvalidRequestError, PayloadTooLargeError, from_store_error
-from service.rest.auth import Authenticator
 
 UPLOAD_FIELDS = {"env", "kind", "goal", "weights", "spec", "metadata", "trained_against", "alias",
                  "idempotent", "expected_sha256"}

@@ -39,12 +39,12 @@ _obs, _request = engine_tests._obs, engine_tests._request
 class ServerThread:
     """A grpc.aio server from ``create_server`` on its own event loop in a background thread."""
 
-    def __init__(self, engine: Any) -> None:
+    def __init__(self, engine: Any, **options: Any) -> None:
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()
         self.server = self.run(grpc_server.create_server(engine, "127.0.0.1", 0,
-                                                         max_message_bytes=MAX_MESSAGE))
+                                                         max_message_bytes=MAX_MESSAGE, **options))
         self.run(grpc_server.start(self.server))
         self.target = f"127.0.0.1:{grpc_server.bound_port(self.server)}"
         self.stopped = False

@@ -1,4 +1,4 @@
-"""Bearer tokens with scopes for the REST API (``infer``, ``read``, ``write``, ``admin``).
+"""Bearer tokens with scopes (``infer``, ``read``, ``write``, ``admin``), for REST and gRPC alike.
 
 Write and admin routes always need a token; ``infer`` needs one when the service is configured
 so (by default: when it binds to a non-loopback address). Tokens are checked against the store's
@@ -29,8 +29,7 @@ class Authenticator:
         self.store, self.require_infer, self.cache_s = store, require_infer, cache_s
         self._cache: dict[str, tuple[Token, float]] = {}
 
-    def _token(self, request: Request, cached: bool) -> Token:
-        header = request.headers.get("authorization", "")
+    def _token(self, header: str, cached: bool) -> Token:
         scheme, _, secret = header.partition(" ")
         if scheme.lower() != "bearer" or not secret.strip():
             raise UnauthorizedError(BAD_TOKEN)
@@ -53,11 +52,18 @@ class Authenticator:
             self._cache[key] = (token, time.monotonic() + self.cache_s)
         return token
 
-    def require(self, request: Request, scope: str) -> Token | None:
-        """The caller's token if it grants ``scope``; 401 without a valid one, 403 without the scope."""
+    def check(self, header: str | None, scope: str) -> Token | None:
+        """The token of an ``Authorization`` header value if it grants ``scope``.
+
+        401 without a valid token, 403 without the scope; None when ``infer`` is open.
+        """
         if scope == "infer" and not self.require_infer:
             return None
-        token = self._token(request, cached=scope == "infer")
+        token = self._token(header or "", cached=scope == "infer")
         if not token.allows(scope):
             raise ForbiddenError(f"this token lacks the {scope!r} scope")
         return token
+
+    def require(self, request: Request, scope: str) -> Token | None:
+        """:meth:`check` for a REST request."""
+        return self.check(request.headers.get("authorization"), scope)
