@@ -1,0 +1,143 @@
+"""Batch evaluation: lockstep episodes, the methods, metrics with confidence intervals, reports —
+the same numbers in process and over REST."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from policy_store.artifacts import encode_safetensors
+from policy_store.networks import init_tensors, paper_spec, parse_spec
+from policy_store.store import PolicyStore
+from service.cli import app
+from trainer import envs
+from trainer.evaluate import METHODS, Scenario, evaluate, mean_ci, over_rest, summarize, write_report
+
+REPO = Path(__file__).resolve().parents[2]
+GOALS = ("a0", "e4")
+
+
+def _register(store: PolicyStore, kind: str, goal: str, seed: int) -> None:
+    shapes = envs.make("particle").spec().observation_shapes
+    view = {"task": "task", "joint": "task", "interaction": "interaction",
+            "goal_inference": "goal_inference"}[kind]
+    spec = paper_spec(kind, shapes[view], action_count=5, goal_count=35, conv=False, hidden=(16,))
+    tensors = init_tensors(parse_spec(spec), seed)
+    for name in tensors:  # larger weights: decisive, distinct policies (random init is near uniform)
+        tensors[name] = tensors[name] * 4.0
+    store.register("particle", kind, goal, encode_safetensors(tensors), spec, actor="t",
+                   aliases=["production"])
+
+
+@pytest.fixture
+def particle_store(tmp_path: Path) -> Iterator[PolicyStore]:
+    store = PolicyStore.open(f"sqlite:///{tmp_path / 'ev.sqlite'}", str(tmp_path / "art"), check_schema=False)
+    store.upgrade()
+    spec = envs.make("particle").spec()
+    store.register_environment(spec.name, {k: list(v) for k, v in spec.observation_shapes.items()},
+                               spec.action_count, spec.goals, spec.options, actor="t")
+    for i, goal in enumerate(GOALS):
+        _register(store, "task", goal, 10 + i)
+        _register(store, "interaction", goal, 20 + i)
+    _register(store, "goal_inference", "", 30)
+    _register(store, "joint", "a0+e4", 40)
+    yield store
+    store.close()
+
+
+SCENARIO = Scenario("particle", 2, (("a0", "e4"),), {"max_steps": 12})
+
+
+def test_every_method_runs_and_seeds_reproduce(particle_store: PolicyStore) -> None:
+    results = evaluate(particle_store, SCENARIO, episodes=3, seeds=(0, 1))
+    assert len(results) == len(METHODS) * 2 * 3
+    assert {r.method for r in results} == set(METHODS)
+    assert all(r.steps == 12 for r in results)
+    again = evaluate(particle_store, SCENARIO, episodes=3, seeds=(0, 1))
+    assert [r.focal_reward for r in again] == [r.focal_reward for r in results]
+    by = {m: [r.focal_reward for r in results if r.method == m] for m in METHODS}
+    assert by["entropy"] != by["task"]  # the blend changes what the focal agent does
+    assert by["joint"] != by["task"]
+    scores = [r for r in results if r.method == "entropy"]
+    assert all(0.0 <= r.others_completed <= 1.0 for r in scores)
+    assert all(sum(r.gi_counts) == 12 for r in scores)  # one other agent scored every step
+    assert all(sum(r.gi_counts) == 0 for r in results if r.method == "perfect_gi")
+
+
+def test_summary_is_per_seed_means_with_a_t_interval(particle_store: PolicyStore) -> None:
+    results = evaluate(particle_store, SCENARIO, methods=("task",), episodes=4, seeds=(0, 1, 2))
+    per_seed = [np.mean([r.focal_reward for r in results if r.seed == s]) for s in (0, 1, 2)]
+    got = summarize(results)["task"]["focal_reward"]
+    assert got["mean"] == pytest.approx(float(np.mean(per_seed)))
+    assert got["ci95"] == pytest.approx(4.303 * float(np.std(per_seed, ddof=1)) / math.sqrt(3))
+    stat = mean_ci([1.0, 2.0, 3.0])
+    assert (stat["mean"], round(stat["ci95"], 3), stat["n"]) == (2.0, 2.484, 3)
+    assert math.isnan(mean_ci([5.0])["ci95"])
+
+
+def test_report_files(particle_store: PolicyStore, tmp_path: Path) -> None:
+    results = evaluate(particle_store, SCENARIO, methods=("entropy", "task"), episodes=2, seeds=(0, 1))
+    summary = write_report(tmp_path / "out", SCENARIO, results)
+    assert set(summary) == {"entropy", "task"}
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == ["completion.png", "gi_accuracy.png", "report.md", "results.json", "reward.png"]
+    table = [line for line in (tmp_path / "out" / "report.md").read_text().splitlines()
+             if line.startswith("| entropy") or line.startswith("| task")]
+    assert len(table) == 2 and "(2 seeds)" in table[0]
+    assert (tmp_path / "out" / "completion.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_over_rest_equals_in_process(particle_store: PolicyStore, tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "COEXIST_DATABASE_URL": particle_store.url,
+           "COEXIST_ARTIFACT_ROOT": particle_store.artifacts.describe(), "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port),
+                             "--grpc-port", "0", "--log-level", "warning"], env=env, cwd=REPO)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert proc.poll() is None and time.monotonic() < deadline, "the server did not start"
+            time.sleep(0.1)
+        local = evaluate(particle_store, SCENARIO, methods=("entropy",), episodes=2, seeds=(3,))
+        remote = evaluate(particle_store, SCENARIO, methods=("entropy",), episodes=2, seeds=(3,),
+                          step=over_rest(base))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    assert [r.focal_reward for r in remote] == pytest.approx([r.focal_reward for r in local])
+    assert [r.gi_hits for r in remote] == [r.gi_hits for r in local]
+
+
+def test_cli(particle_store: PolicyStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COEXIST_DATABASE_URL", particle_store.url)
+    monkeypatch.setenv("COEXIST_ARTIFACT_ROOT", particle_store.artifacts.describe())
+    runner = CliRunner()
+    ok = runner.invoke(app, ["evaluate", "particle", "-c", "a0,e4", "--episodes", "2", "--seeds", "0,1",
+                             "--methods", "entropy,task", "--out", str(tmp_path / "cli")])
+    assert ok.exit_code == 0, ok.output
+    assert "8 episodes" in ok.output and (tmp_path / "cli" / "report.md").exists()
+    bad = runner.invoke(app, ["evaluate", "particle", "-c", "a0", "--agents", "2"])
+    assert bad.exit_code == 2 and "names 1 goals for 2 agents" in bad.output
+    unknown = runner.invoke(app, ["evaluate", "particle", "-c", "a0,e4", "--methods", "magic",
+                                  "--out", str(tmp_path / "x")])
+    assert unknown.exit_code == 1 and "unknown method" in unknown.output

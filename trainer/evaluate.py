@@ -1,0 +1,374 @@
+"""Batch evaluation: does the blended agent do its own job and help the others? (the paper's §4)
+
+Many episodes run in lockstep. Every step, the focal agent (``agent_0``) asks the service for its
+action — in process through the same :class:`service.engine.Engine`, or over REST
+(``/v1/act/batch``) or gRPC (``ActBatch``) — one batch for all running episodes; the other agents
+run their own task policies (from the store, sampled, seeded). Methods:
+
+- ``entropy`` — the paper's blending, goals inferred by the GI model from each other's history;
+- ``equal`` — the ablation (w_t = ½, weights = goal probabilities);
+- ``task`` — the task policy alone (no regard for the others);
+- ``perfect_gi`` — entropy blending told the others' true goals;
+- ``joint`` — the joint-reward learner for that exact goal combination (``env/joint/a+b+...``).
+
+Metrics per episode: completion of the focal agent and of the others, the focal agent's and the
+team's reward, and, for methods that infer goals, whether the most probable inferred goal was the
+true one, in 10 bins of normalised episode time. Per method they are averaged per seed and given
+with a 95% confidence interval over seeds (Student's t).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policy_store.entities import JOINT_GOAL_SEPARATOR
+from policy_store.networks import parse_spec
+from policy_store.store import PolicyStore
+from service.schema import ActRequest, ActResponse, OtherAgent
+from trainer import envs
+from trainer.fast import FastNetwork, PolicyActor
+
+METHODS = ("entropy", "equal", "task", "perfect_gi", "joint")
+FOCAL = "agent_0"
+TIME_BINS = 10
+_MODES = {"entropy": "entropy", "equal": "equal", "task": "task", "perfect_gi": "entropy"}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What is evaluated: an environment, how many agents, which goal combinations (agent_0 first)."""
+
+    env: str
+    n_agents: int
+    combinations: tuple[tuple[str, ...], ...]
+    env_options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.n_agents < 1:
+            raise ValueError("n_agents must be at least 1")
+        for combo in self.combinations:
+            if len(combo) != self.n_agents:
+                raise ValueError(f"goal combination {combo} names {len(combo)} goals for "
+                                 f"{self.n_agents} agents")
+
+
+@dataclass
+class EpisodeResult:
+    """One episode of one method."""
+
+    method: str
+    seed: int
+    combination: tuple[str, ...]
+    focal_completed: bool
+    others_completed: float
+    focal_reward: float
+    team_reward: float
+    steps: int
+    gi_hits: list[float] = field(default_factory=list)
+    gi_counts: list[int] = field(default_factory=list)
+
+
+Step = Callable[[list[ActRequest]], list[ActResponse]]
+
+
+def in_process(store: PolicyStore) -> Step:
+    """Steps answered by an engine in this process."""
+    from service.engine import Engine
+
+    engine = Engine(store)
+    return engine.act_batch
+
+
+def over_rest(url: str, token: str | None = None) -> Step:
+    """Steps answered by a service's ``/v1/act/batch``."""
+    from service.client import RestClient
+
+    client = RestClient(url, token=token, timeout=120)
+    return client.act_batch
+
+
+def over_grpc(target: str, token: str | None = None) -> Step:
+    """Steps answered by a service's gRPC ``ActBatch``."""
+    from service.grpc.client import GrpcClient
+
+    client = GrpcClient(target, token=token, timeout=120)
+    return client.act_batch
+
+
+class _TaskPolicies:
+    """The others' task policies (and the joint learners), loaded once from the store."""
+
+    def __init__(self, store: PolicyStore, env: str, alias: str) -> None:
+        self.store, self.env, self.alias = store, env, alias
+        self._nets: dict[str, FastNetwork] = {}
+
+    def network(self, kind: str, goal: str) -> FastNetwork:
+        key = f"{self.env}/{kind}/{goal}:{self.alias}"
+        if key not in self._nets:
+            loaded = self.store.load(key)
+            self._nets[key] = FastNetwork(parse_spec(loaded.version.spec), loaded.tensors)
+        return self._nets[key]
+
+
+def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] = METHODS,
+             episodes: int = 10, seeds: Sequence[int] = (0,), step: Step | None = None,
+             alias: str = "production", batch: int = 32,
+             progress: Callable[[str, int, int], None] | None = None) -> list[EpisodeResult]:
+    """Run ``episodes`` per combination per seed for each method; every episode's result."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
+    step = step or in_process(store)
+    policies = _TaskPolicies(store, scenario.env, alias)
+    results: list[EpisodeResult] = []
+    total = len(methods) * len(seeds) * len(scenario.combinations) * episodes
+    done = 0
+    for method in methods:
+        for seed in seeds:
+            for c, combo in enumerate(scenario.combinations):
+                for start in range(0, episodes, batch):
+                    count = min(batch, episodes - start)
+                    episode_seeds = [seed * 1_000_003 + c * 10_007 + start + k for k in range(count)]
+                    results += _run_lockstep(scenario, combo, method, seed, episode_seeds, step,
+                                             policies, alias)
+                    done += count
+                    if progress is not None:
+                        progress(method, done, total)
+    return results
+
+
+def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed: int,
+                  episode_seeds: list[int], step: Step, policies: _TaskPolicies,
+                  alias: str) -> list[EpisodeResult]:
+    worlds = []
+    for s in episode_seeds:
+        env = envs.make(scenario.env, n_agents=scenario.n_agents, goals=list(combo), **scenario.env_options)
+        env.reset(seed=s)
+        rng = np.random.default_rng(s)
+        others = {f"agent_{i}": PolicyActor(policies.network("task", combo[i]), rng)
+                  for i in range(1, scenario.n_agents)}
+        worlds.append(_World(env, others, combo, s, rng))
+    joint = (policies.network("joint", JOINT_GOAL_SEPARATOR.join(combo))
+             if method == "joint" else None)
+    while any(w.running for w in worlds):
+        live = [w for w in worlds if w.running]
+        focal_live = [w for w in live if FOCAL in w.env.agents]
+        actions: dict[int, int] = {}
+        if joint is not None:
+            for w in focal_live:
+                actions[id(w)] = PolicyActor(joint, w.rng)(w.env.task_observation(FOCAL))
+        elif focal_live:
+            answers = step([w.request(method, alias) for w in focal_live])
+            for w, answer in zip(focal_live, answers, strict=True):
+                actions[id(w)] = answer.action
+                if method != "perfect_gi":  # told the goals: nothing inferred to score
+                    w.score_inference(answer)
+        for w in live:
+            w.advance(actions.get(id(w)))
+    return [w.result(method, seed) for w in worlds]
+
+
+class _World:
+    """One running episode and its bookkeeping."""
+
+    def __init__(self, env: Any, others: dict[str, PolicyActor], combo: tuple[str, ...], seed: int,
+                 rng: np.random.Generator) -> None:
+        self.env, self.others, self.combo, self.seed, self.rng = env, others, combo, seed, rng
+        self.max_steps = int(env.spec().options.get("max_steps", 400)) if hasattr(env, "spec") else 400
+        self.t = 0
+        self.rewards = {a: 0.0 for a in env.possible_agents}
+        self.completed = {a: False for a in env.possible_agents}
+        self.gi_hits = [0.0] * TIME_BINS
+        self.gi_counts = [0] * TIME_BINS
+
+    @property
+    def running(self) -> bool:
+        return bool(self.env.agents)
+
+    def request(self, method: str, alias: str) -> ActRequest:
+        others = []
+        for agent in self.env.agents:
+            if agent == FOCAL:
+                continue
+            view = self.env.interaction_observation(FOCAL, agent)
+            goal = self.combo[int(agent.split("_")[1])]
+            if method == "perfect_gi":
+                others.append(OtherAgent(agent, view, goal=goal))
+            else:
+                history = list(self.env.goal_inference_observation(agent))
+                others.append(OtherAgent(agent, view, history=history))
+        return ActRequest(self.env_name, self.combo[0], self.env.task_observation(FOCAL), others,
+                          mode=_MODES[method], sample=True, seed=int(self.rng.integers(2**62)),
+                          alias=alias)
+
+    @property
+    def env_name(self) -> str:
+        return str(self.env.spec().name)
+
+    def score_inference(self, answer: ActResponse) -> None:
+        if not answer.others or not answer.others[0].goal_probs:
+            return
+        bin_ = min(TIME_BINS - 1, int(TIME_BINS * self.t / max(1, self.max_steps)))
+        for other in answer.others:
+            truth = self.combo[int(other.id.split("_")[1])]
+            guess = max(other.goal_probs, key=other.goal_probs.__getitem__)
+            self.gi_hits[bin_] += float(guess == truth)
+            self.gi_counts[bin_] += 1
+
+    def advance(self, focal_action: int | None) -> None:
+        actions = {}
+        for agent in self.env.agents:
+            if agent == FOCAL:
+                actions[agent] = 0 if focal_action is None else focal_action
+            else:
+                actions[agent] = self.others[agent](self.env.task_observation(agent))
+        _, rewards, _, _, infos = self.env.step(actions)
+        for agent, r in rewards.items():
+            self.rewards[agent] += float(r)
+        for agent, info in infos.items():
+            self.completed[agent] = bool(info.get("completed", self.completed[agent]))
+        self.t += 1
+
+    def result(self, method: str, seed: int) -> EpisodeResult:
+        others = [a for a in self.env.possible_agents if a != FOCAL]
+        return EpisodeResult(
+            method=method, seed=seed, combination=self.combo,
+            focal_completed=self.completed[FOCAL],
+            others_completed=float(np.mean([self.completed[a] for a in others])) if others else math.nan,
+            focal_reward=self.rewards[FOCAL], team_reward=float(sum(self.rewards.values())),
+            steps=self.t, gi_hits=list(self.gi_hits), gi_counts=list(self.gi_counts))
+
+
+# -- aggregation and reports -------------------------------------------------------------------
+
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
+        10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def _t95(dof: int) -> float:
+    if dof <= 0:
+        return math.nan
+    keys = sorted(k for k in _T95 if k <= dof)
+    return _T95[keys[-1]] if dof < 30 else 1.96
+
+
+def mean_ci(values: Sequence[float]) -> dict[str, float]:
+    """Mean and the half-width of a 95% confidence interval (Student's t over the values)."""
+    x = np.asarray([v for v in values if not math.isnan(v)], dtype=np.float64)
+    if x.size == 0:
+        return {"mean": math.nan, "ci95": math.nan, "n": 0}
+    half = _t95(x.size - 1) * float(x.std(ddof=1)) / math.sqrt(x.size) if x.size > 1 else math.nan
+    return {"mean": float(x.mean()), "ci95": half, "n": int(x.size)}
+
+
+METRICS = ("focal_completed", "others_completed", "focal_reward", "team_reward")
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
+    """Per method: each metric's mean over each seed's episodes, then mean ± CI over seeds."""
+    out: dict[str, Any] = {}
+    for method in dict.fromkeys(r.method for r in results):
+        mine = [r for r in results if r.method == method]
+        seeds = sorted({r.seed for r in mine})
+        entry: dict[str, Any] = {"episodes": len(mine), "seeds": len(seeds)}
+        for metric in METRICS:
+            per_seed = [float(np.nanmean([float(getattr(r, metric)) for r in mine if r.seed == s]))
+                        for s in seeds]
+            entry[metric] = mean_ci(per_seed)
+        hits = np.sum([r.gi_hits for r in mine], axis=0)
+        counts = np.sum([r.gi_counts for r in mine], axis=0)
+        if counts.sum() > 0:
+            entry["gi_accuracy_by_time"] = [float(h / c) if c else None
+                                            for h, c in zip(hits, counts, strict=True)]
+        out[method] = entry
+    return out
+
+
+def write_report(out_dir: Path, scenario: Scenario, results: Sequence[EpisodeResult], *,
+                 title: str | None = None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """JSON (every episode and the summary), PNG figures, and a Markdown report embedding them."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(results)
+    payload = {"scenario": asdict(scenario), "summary": summary, **(extra or {}),
+               "episodes": [asdict(r) for r in results]}
+    (out_dir / "results.json").write_text(json.dumps(payload, indent=1, default=str) + "\n")
+    figures = _figures(out_dir, summary)
+    title = title or f"{scenario.env}, {scenario.n_agents} agents"
+    lines = [f"# Evaluation: {title}", "",
+             f"{len(scenario.combinations)} goal combination(s); methods: {', '.join(summary)}.", "",
+             "| method | focal completion | others' completion | focal reward | team reward | episodes |",
+             "|---|---|---|---|---|---|"]
+    for method, s in summary.items():
+        cells = [_fmt(s[m]) for m in METRICS]
+        lines.append(f"| {method} | {' | '.join(cells)} | {s['episodes']} ({s['seeds']} seeds) |")
+    lines += ["", "Means over evaluation seeds ± the half-width of a 95% confidence interval.", ""]
+    lines += [f"![{name}]({name}.png)" for name in figures]
+    (out_dir / "report.md").write_text("\n".join(lines) + "\n")
+    return summary
+
+
+def _fmt(stat: dict[str, float]) -> str:
+    if math.isnan(stat["mean"]):
+        return "–"
+    ci = "" if math.isnan(stat["ci95"]) else f" ± {stat['ci95']:.2f}"
+    return f"{stat['mean']:.2f}{ci}"
+
+
+def _figures(out_dir: Path, summary: dict[str, Any]) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    methods = list(summary)
+    for metric_pair, name, ylabel in [
+        (("focal_completed", "others_completed"), "completion", "completion rate"),
+        (("focal_reward", "team_reward"), "reward", "episode reward"),
+    ]:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        width = 0.38
+        xs = np.arange(len(methods))
+        for k, metric in enumerate(metric_pair):
+            means = [summary[m][metric]["mean"] for m in methods]
+            errs = [0.0 if math.isnan(summary[m][metric]["ci95"]) else summary[m][metric]["ci95"]
+                    for m in methods]
+            ax.bar(xs + (k - 0.5) * width, means, width, yerr=errs, capsize=3,
+                   label=metric.replace("_", " "))
+        ax.set_xticks(xs, methods)
+        ax.set_ylabel(ylabel)
+        ax.legend(frameon=False)
+        fig.tight_layout()
+        fig.savefig(out_dir / f"{name}.png", dpi=110)
+        plt.close(fig)
+        names.append(name)
+    curves = {m: s["gi_accuracy_by_time"] for m, s in summary.items() if "gi_accuracy_by_time" in s}
+    if curves:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        centres = (np.arange(TIME_BINS) + 0.5) / TIME_BINS
+        for m, ys in curves.items():
+            ax.plot(centres, [np.nan if y is None else y for y in ys], marker="o", label=m)
+        ax.set_xlabel("normalised episode time")
+        ax.set_ylabel("goal-inference accuracy")
+        ax.set_ylim(0, 1)
+        ax.legend(frameon=False)
+        fig.tight_layout()
+        fig.savefig(out_dir / "gi_accuracy.png", dpi=110)
+        plt.close(fig)
+        names.append("gi_accuracy")
+    return names
+
+
+def timed_evaluate(*args: Any, **kwargs: Any) -> tuple[list[EpisodeResult], float]:
+    """:func:`evaluate` and its wall time in seconds."""
+    t0 = time.perf_counter()
+    results = evaluate(*args, **kwargs)
+    return results, time.perf_counter() - t0
