@@ -420,3 +420,36 @@ def token_revoke(name: Annotated[str, typer.Argument(help="The token's name.")],
     with _store(database_url, artifact_root) as store:
         store.revoke_token(name, actor=_actor(by))
     typer.echo(f"revoked {name}")
+
+
+@app.command("export")
+def export_cmd(
+    out: Annotated[Path, typer.Argument(help="Directory to write the zoo to.")],
+    env: Annotated[list[str] | None, typer.Option("--env", help="Only these environments.")] = None,
+    alias: Annotated[str, typer.Option(help="Export the versions this alias points at.")] = "production",
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+) -> None:
+    """Export a zoo: the aliased versions (and their lineage) with a manifest of digests."""
+    from policy_store.zoo import export_zoo
+
+    with _store(database_url, artifact_root) as store:
+        manifest = export_zoo(store, out, envs=env, alias=alias)
+    size = sum(v["size_bytes"] for v in manifest["versions"])
+    typer.echo(f"exported {len(manifest['versions'])} versions ({size / 2**20:.1f} MiB) to {out}")
+
+
+@app.command("import")
+def import_cmd(
+    source: Annotated[Path, typer.Argument(help="A zoo directory (with manifest.json).")],
+    database_url: DatabaseOpt = None,
+    artifact_root: ArtifactOpt = None,
+    by: ActorOpt = None,
+) -> None:
+    """Import a zoo into this store (verified first; importing twice changes nothing)."""
+    from policy_store.zoo import import_zoo
+
+    with _store(database_url, artifact_root) as store:
+        report = import_zoo(store, source, actor=_actor(by))
+    typer.echo(f"imported {len(report.mapping)} versions ({report.new} new) and "
+               f"{report.environments} environments from {source}")
