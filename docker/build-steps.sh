@@ -1,0 +1,37 @@
+#!/bin/sh
+# Every step that builds coexist's runtime: a virtual environment at $1 holding the project from
+# $2. The Dockerfile RUNs this very script in its build stage, and tests/deploy/test_docker_files.py
+# runs it into a temporary directory on this machine, so the image's build and the tested build
+# cannot drift apart.
+#
+#   build-steps.sh VENV SOURCE_DIR
+#
+# COEXIST_EXTRAS   extras to install (default: postgres; add ",distributed" for a Ray image)
+# COEXIST_TORCH_INDEX
+#                  a wheel index holding the CPU build of torch. On a normal build host (the
+#                  Dockerfile) this is the PyTorch CPU wheel index; on this project's machines the
+#                  CPU build of torch==2.13.0 is a local file that pip finds by its configured
+#                  find-links, so the variable stays unset and the step installs offline.
+# PYTHON           the interpreter to build the environment with (default: python3.11)
+set -eu
+
+VENV=${1:?usage: build-steps.sh VENV SOURCE_DIR}
+SOURCE=${2:?usage: build-steps.sh VENV SOURCE_DIR}
+EXTRAS=${COEXIST_EXTRAS:-postgres}
+PYTHON=${PYTHON:-python3.11}
+
+"$PYTHON" -m venv "$VENV"
+PIP="$VENV/bin/python -m pip --no-input"
+$PIP install --quiet --upgrade pip
+
+# torch first and pinned, alone: any other resolution of it pulls a multi-GB CUDA build.
+if [ -n "${COEXIST_TORCH_INDEX:-}" ]; then
+  $PIP install --quiet --index-url "$COEXIST_TORCH_INDEX" torch==2.13.0
+else
+  $PIP install --quiet torch==2.13.0
+fi
+
+# The project itself, not editable: the environment must not point back at the source tree.
+$PIP install --quiet "$SOURCE[$EXTRAS]"
+"$VENV/bin/python" -c "import torch, sys; assert torch.__version__.startswith('2.13.0'), torch.__version__"
+"$VENV/bin/coexist" --help >/dev/null
