@@ -3,12 +3,14 @@
 It drives the real `coexist` commands in process and prints each one as an operator would type
 it: migrate a fresh store, register the built-in environments, register policies (random
 weights stand in until the trainer lands), promote one with a compare-and-set, deprecate one,
-catch a tampered artifact with `verify`, read the audit trail; then it starts `coexist serve`
-and steps a short cooking episode through `/v1/act`, printing the blending weights.
+catch a tampered artifact with `verify`, read the audit trail; then it starts `coexist serve`,
+steps a cooking episode through `/v1/act` with a live view of the kitchen, the robot's actions and
+the blending weights, and leaves the service running (``COEXIST_DEMO_KEEP_SERVING=0``: it stops).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shlex
@@ -23,6 +25,7 @@ from policy_store.artifacts import encode_safetensors
 from policy_store.networks import init_tensors, paper_spec, parse_spec
 
 ROOT = Path(os.environ.get("COEXIST_DEMO_DIR", "runs/demo")).resolve()
+STEPS = 30
 
 
 def _run(*args: str, expect_fail: bool = False) -> None:
@@ -59,12 +62,18 @@ def _write_policy(kind: str, env: dict[str, object], seed: int) -> list[str]:
     return ["--weights", str(weights), "--spec", str(spec_path)]
 
 
-def _free_port() -> int:
+def _port(preferred: int) -> int:
+    """``preferred`` if it is free on loopback, else any free port."""
     import socket
 
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+    for candidate in (preferred, 0):
+        with socket.socket() as sock:
+            try:
+                sock.bind(("127.0.0.1", candidate))
+            except OSError:
+                continue
+            return int(sock.getsockname()[1])
+    raise SystemExit("demo: no free port")
 
 
 def _serve_and_call(cooking: dict[str, Any]) -> None:
@@ -77,6 +86,7 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
 
     from policy_store.store import PolicyStore
     from service.client import RestClient
+    from service.demo_view import EpisodeView
     from service.schema import OtherAgent
     from trainer import envs
 
@@ -91,10 +101,10 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
         store.register("cooking", kind, goal, Path(args[1]).read_bytes(), spec, actor="demo-operator",
                        aliases=["production"])
     store.close()
-    port = _free_port()
+    port, grpc = _port(8000), _port(50051)
     server = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port), "--grpc-port",
-         str(_free_port()), "--log-level", "warning"], env=dict(os.environ))
+         str(grpc), "--log-level", "warning"], env=dict(os.environ))
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -108,23 +118,27 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
                 raise SystemExit("demo: the service did not start")
             time.sleep(0.2)
         env = envs.make("cooking", n_agents=2, goals=["cucumber_onion", "bread_carrot"],
-                        scenario="interaction")
+                        scenario="interaction", render_mode="ansi")
         env.reset(seed=3)
-        print(f"\n$ curl -X POST {base}/v1/act   # 6 steps of a cooking episode, the robot blending")
-        print("step  action  task_weight  human's goal probs (top)     blend weight of that goal")
-        with RestClient(base) as client:
-            for step in range(6):
+        print(f"\n$ POST {base}/v1/act, every step of a cooking episode: the robot (0, left room, "
+              "cucumber_onion) blends; the human (1, right room) cooks bread_carrot")
+        with RestClient(base) as client, EpisodeView(STEPS) as view:
+            for step in range(STEPS):
                 answer = client.act(
                     "cooking", "cucumber_onion", env.task_observation("agent_0"),
                     others=[OtherAgent("human", env.interaction_observation("agent_0", "agent_1"),
                                        history=list(env.goal_inference_observation("agent_1")))],
                     seed=step)
-                probs = answer.others[0].goal_probs
-                top = max(probs, key=probs.__getitem__)
-                print(f"{step:>4}  {answer.action:>6}  {answer.task_weight:>11.3f}  "
-                      f"{top:>16} {probs[top]:.2f}          {answer.others[0].weights.get(top, 0.0):.3f}")
+                view.update(step, str(env.render()), answer)
                 env.step({"agent_0": answer.action, "agent_1": int(env.action_space("agent_1").sample())})
-        print(f"\nAPI docs were at {base}/docs; `coexist serve` runs it again (see docs/service.md).")
+                if not env.agents:
+                    break
+        keep = os.environ.get("COEXIST_DEMO_KEEP_SERVING", "1") != "0"
+        print(f"\nThe service is at {base} — API docs: {base}/docs — gRPC on {grpc}.")
+        if keep:
+            print("It keeps serving until you press Ctrl-C.", flush=True)
+            with contextlib.suppress(KeyboardInterrupt):
+                server.wait()
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=30)
@@ -138,8 +152,8 @@ def main() -> None:
     os.environ["COEXIST_ARTIFACT_ROOT"] = str(ROOT / "artifacts")
     os.environ.setdefault("COEXIST_USER", "demo-operator")
     print(f"coexist demo — an embedded store in {ROOT}")
-    print("(the service, the trainer and evaluation arrive with later issues; the policies below "
-          "carry random weights)")
+    print("(no trained zoo ships yet: the policies below carry random weights; `coexist train` "
+          "makes real ones)")
 
     _run("store", "upgrade")
     _run("store", "envs", "register", "--all")

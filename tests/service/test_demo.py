@@ -14,6 +14,7 @@ def test_demo_runs_and_leaves_an_inspectable_store(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setenv("COEXIST_DEMO_DIR", str(tmp_path / "demo"))
+    monkeypatch.setenv("COEXIST_DEMO_KEEP_SERVING", "0")
     import importlib
 
     import service.demo as demo
@@ -25,8 +26,8 @@ def test_demo_runs_and_leaves_an_inspectable_store(
     assert "checked 3 versions: 1 problem(s)" in out
     lines = out.splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("step  action"))
-    steps = [line.split() for line in lines[header + 1 : header + 7]]
-    assert [int(s[0]) for s in steps] == list(range(6))  # six blended steps came back
+    steps = [line.split() for line in lines[header + 1 : header + 31]]
+    assert [int(s[0]) for s in steps] == list(range(30))  # thirty blended steps came back
     assert all(0.0 <= float(s[2]) <= 1.0 for s in steps)
     store = PolicyStore.open(f"sqlite:///{tmp_path / 'demo' / 'store.sqlite'}",
                              str(tmp_path / "demo" / "artifacts"))
