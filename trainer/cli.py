@@ -123,6 +123,10 @@ def train_plan(
     out: Path | None = typer.Option(None, "--out", help="Where curves (PNG) and the run summary go "
                                     "(default: runs/<plan name>)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars per job."),
+    ray_address: str | None = typer.Option(
+        None, "--ray-address", help="Run the jobs as Ray tasks: a cluster's address (host:6379, ray://host:"
+        "10001, auto) or 'local' for a Ray instance on this machine (--jobs CPUs). The store must be "
+        "reachable from every worker."),
 ) -> None:
     """Train a plan's policies into the store; jobs already there (same plan and seed) are skipped."""
     from policy_store.config import StoreSettings
@@ -139,7 +143,18 @@ def train_plan(
         out_dir = out or Path("runs") / parsed.name
         workers = jobs or default_workers()
         with _plan_progress(parsed, enabled=progress) as (on_event, report_inline):
-            executor = InlineExecutor(report_inline) if workers == 1 else LocalExecutor(workers)
+            executor: Any
+            if ray_address is not None:
+                from trainer.ray_executor import RayExecutor
+
+                try:
+                    executor = RayExecutor(ray_address, num_cpus=jobs or None)
+                except RuntimeError as exc:
+                    raise ValueError(str(exc)) from None
+            elif workers == 1:
+                executor = InlineExecutor(report_inline)
+            else:
+                executor = LocalExecutor(workers)
             try:
                 report = run_plan(parsed, database_url=url, artifact_root=artifact_root,
                                   executor=executor, out_dir=out_dir, on_event=on_event)

@@ -10,7 +10,7 @@ in ``docs/training.md``; ``trainer/plans/`` holds the plans.
 
 Executors are the seam for running elsewhere: anything with ``submit(job, ctx) -> Future`` and
 ``shutdown()`` can run the graph (:class:`InlineExecutor` in this process, :class:`LocalExecutor`
-in a process pool; a Ray executor is a later addition of the same shape).
+in a process pool; ``trainer.ray_executor.RayExecutor`` as Ray tasks on a cluster).
 """
 
 from __future__ import annotations
