@@ -62,31 +62,12 @@ def _write_policy(kind: str, env: dict[str, object], seed: int) -> list[str]:
     return ["--weights", str(weights), "--spec", str(spec_path)]
 
 
-def _port(preferred: int) -> int:
-    """``preferred`` if it is free on loopback, else any free port."""
-    import socket
-
-    for candidate in (preferred, 0):
-        with socket.socket() as sock:
-            try:
-                sock.bind(("127.0.0.1", candidate))
-            except OSError:
-                continue
-            return int(sock.getsockname()[1])
-    raise SystemExit("demo: no free port")
-
-
 def _serve_and_call(cooking: dict[str, Any]) -> None:
     """Register what one blended step needs, start `coexist serve`, and step an episode through it."""
-    import signal
-    import subprocess
-    import time
-
-    import httpx
-
     from policy_store.store import PolicyStore
     from service.client import RestClient
     from service.demo_view import EpisodeView
+    from service.process import free_port, spawn_serve, stop, wait_ready
     from service.schema import OtherAgent
     from trainer import envs
 
@@ -101,22 +82,14 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
         store.register("cooking", kind, goal, Path(args[1]).read_bytes(), spec, actor="demo-operator",
                        aliases=["production"])
     store.close()
-    port, grpc = _port(8000), _port(50051)
-    server = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port), "--grpc-port",
-         str(grpc), "--log-level", "warning"], env=dict(os.environ))
+    port, grpc = free_port(8000), free_port(50051)
+    server = spawn_serve(port, grpc)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit("demo: the service did not start")
-            time.sleep(0.2)
+        try:
+            wait_ready(base, server)
+        except RuntimeError as exc:
+            raise SystemExit(f"demo: the service did not start: {exc}") from None
         env = envs.make("cooking", n_agents=2, goals=["cucumber_onion", "bread_carrot"],
                         scenario="interaction", render_mode="ansi")
         env.reset(seed=3)
@@ -140,8 +113,7 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
             with contextlib.suppress(KeyboardInterrupt):
                 server.wait()
     finally:
-        server.send_signal(signal.SIGTERM)
-        server.wait(timeout=30)
+        stop(server)
 
 
 def main() -> None:

@@ -15,10 +15,11 @@ import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.auth import Authenticator
@@ -129,6 +130,8 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
                        registry=registry)
     latency = Histogram("coexist_request_seconds", "Request latency by route.", ["route"],
                         buckets=LATENCY_BUCKETS, registry=registry)
+    in_flight = Gauge("coexist_requests_in_flight", "Per-step requests being answered now.",
+                      registry=registry)
     registry.register(_EngineCollector(engine))
     app.state.metrics_registry = registry
     problem_responses: dict[int | str, dict[str, Any]] = {
@@ -153,12 +156,15 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
               ) -> Callable[[Request], Awaitable[Response]]:
         async def run(request: Request) -> Response:
             t0 = time.perf_counter()
+            in_flight.inc()
             try:
                 response = await handler(request)
             except ServiceError as exc:
                 response = service_problem(exc)
             except ValidationError as exc:
                 response = validation_problem(exc.errors())
+            finally:
+                in_flight.dec()
             requests.labels(route, str(response.status_code)).inc()
             latency.labels(route).observe(time.perf_counter() - t0)
             return response
@@ -178,7 +184,9 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
             raise InvalidRequestError(
                 f"a batch holds at most {settings.max_batch} requests, got {len(body.requests)}",
                 "requests")
-        answers = engine.act_batch([r.to_request() for r in body.requests])
+        # A batch can take a while: off the event loop, so single steps, health and metrics
+        # keep being answered meanwhile.
+        answers = await run_in_threadpool(engine.act_batch, [r.to_request() for r in body.requests])
         return Response(orjson.dumps({"responses": [a.to_dict() for a in answers]}),
                         media_type="application/json")
 

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -18,16 +15,9 @@ import pytest
 
 from policy_store.store import PolicyStore
 from service.client import GrpcClient, RestClient, ServiceCallError
+from service.process import free_port, spawn_serve, wait_ready
 from service.schema import ActRequest, OtherAgent
 from tests.service.conftest import populate
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _obs(seed: int) -> list[float]:
@@ -48,24 +38,15 @@ def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, int, 
     store.upgrade()
     populate(store)
     port, grpc_port = free_port(), free_port()
-    env = {**os.environ, "COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root,
-           "COEXIST_RELOAD_INTERVAL_S": "0.2", "COEXIST_MAX_BATCH": "4000",
-           "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port),
-         "--grpc-port", str(grpc_port), "--grace", "5", "--log-level", "warning"], env=env, cwd=REPO,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    env = {"COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root,
+           "COEXIST_RELOAD_INTERVAL_S": "0.2", "COEXIST_MAX_BATCH": "4000"}
+    proc = spawn_serve(port, grpc_port, env=env, extra=["--grace", "5"])
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
-        try:
-            if httpx.get(f"{base}/readyz").status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        assert time.monotonic() < deadline, "the server did not become ready"
-        time.sleep(0.1)
+    try:
+        wait_ready(base, proc)
+    except RuntimeError:
+        proc.kill()
+        raise
     try:
         yield proc, base, grpc_port, store
     finally:
@@ -109,7 +90,10 @@ def test_serves_follows_an_alias_and_drains_on_sigterm(
 
         worker = threading.Thread(target=long_batch)
         worker.start()
-        time.sleep(0.3)
+        deadline = time.monotonic() + 30
+        while "coexist_requests_in_flight 1.0" not in httpx.get(f"{base}/metrics").text:
+            assert time.monotonic() < deadline and worker.is_alive(), "the batch never got in flight"
+            time.sleep(0.005)
         signalled = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         worker.join(timeout=30)

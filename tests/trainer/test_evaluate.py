@@ -4,14 +4,9 @@ the same numbers in process and over REST."""
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -20,10 +15,10 @@ from policy_store.artifacts import encode_safetensors
 from policy_store.networks import init_tensors, paper_spec, parse_spec
 from policy_store.store import PolicyStore
 from service.cli import app
+from service.process import free_port, spawn_serve, stop, wait_ready
 from trainer import envs
 from trainer.evaluate import METHODS, Scenario, evaluate, mean_ci, over_rest, summarize, write_report
 
-REPO = Path(__file__).resolve().parents[2]
 GOALS = ("a0", "e4")
 
 
@@ -98,32 +93,17 @@ def test_report_files(particle_store: PolicyStore, tmp_path: Path) -> None:
 
 
 def test_over_rest_equals_in_process(particle_store: PolicyStore, tmp_path: Path) -> None:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {**os.environ, "COEXIST_DATABASE_URL": particle_store.url,
-           "COEXIST_ARTIFACT_ROOT": particle_store.artifacts.describe(), "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--rest-port", str(port),
-                             "--grpc-port", "0", "--log-level", "warning"], env=env, cwd=REPO)
+    port = free_port()
+    proc = spawn_serve(port, env={"COEXIST_DATABASE_URL": particle_store.url,
+                                  "COEXIST_ARTIFACT_ROOT": particle_store.artifacts.describe()})
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None and time.monotonic() < deadline, "the server did not start"
-            time.sleep(0.1)
+        wait_ready(base, proc)
         local = evaluate(particle_store, SCENARIO, methods=("entropy",), episodes=2, seeds=(3,))
         remote = evaluate(particle_store, SCENARIO, methods=("entropy",), episodes=2, seeds=(3,),
                           step=over_rest(base))
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        stop(proc)
     assert [r.focal_reward for r in remote] == pytest.approx([r.focal_reward for r in local])
     assert [r.gi_hits for r in remote] == [r.gi_hits for r in local]
 
