@@ -26,6 +26,7 @@ from benchmarks.common import percentiles, write_result
 from benchmarks.fixtures import COOKING_RIGHT_GOALS, build_store, case_request
 from service.client import request_to_json
 from service.engine import Engine
+from service.schema import ActRequest, OtherAgent
 
 REPO = Path(__file__).resolve().parents[1]
 SEQUENTIAL = 600
@@ -101,15 +102,20 @@ def _load(url: str, body: bytes) -> dict[str, Any]:
             "errors": errors[0], **percentiles(samples)}
 
 
-def main() -> None:
-    torch.set_num_threads(1)
+def _case(env_name: str, others: int, history: bool, goals: tuple[str, ...] | None,
+          with_load: bool) -> dict[str, Any]:
+    from benchmarks.common import time_each
+
     with tempfile.TemporaryDirectory() as tmp:
-        store = build_store(Path(tmp), "cooking", COOKING_RIGHT_GOALS)
-        req = case_request("cooking", 3, history=True, as_lists=True)
+        store = build_store(Path(tmp), env_name, goals)
+        req = case_request(env_name, others, history=history, as_lists=True)
+        if not history and others:  # the goals are known: no GI model, a smaller payload
+            known = store.get_environment(env_name).goals[0]
+            req = ActRequest(req.env, req.goal, req.observation,
+                             [OtherAgent(o.id, o.observation, goal=known) for o in req.others],
+                             sample=True, seed=0)
         engine = Engine(store)
         engine.act(req)
-        from benchmarks.common import time_each
-
         engine_p50 = percentiles(time_each(lambda: engine.act(req), 500))
         store.close()
         body = orjson.dumps(request_to_json(req))
@@ -142,8 +148,9 @@ def main() -> None:
             figures["ratio_p50_vs_minimal_raw"] = c / r
             figures["ratio_p50_vs_minimal_parsed"] = c / p
             figures["ratio_p50_without_engine_vs_minimal_parsed"] = (c - e) / p
-            figures["load_16_clients"] = _load(act, body)
-            figures["load_16_clients_minimal_parsed"] = _load(parsed, body)
+            if with_load:
+                figures["load_16_clients"] = _load(act, body)
+                figures["load_16_clients_minimal_parsed"] = _load(parsed, body)
             b = percentiles(batch)
             figures["batch_64"] = {**b, "observations_per_s": 64 / (b["p50_ms"] / 1e3)}
             figures["payload_bytes"] = len(body)
@@ -151,15 +158,30 @@ def main() -> None:
             for proc in (server, minimal):
                 proc.terminate()
                 proc.wait(timeout=30)
-    write_result("rest", figures, case="cooking: 1 focal, 3 others with histories, 4 interaction goals",
-                 target={"ratio_p50_vs_minimal_max": 1.3})
-    print(f"/v1/act p50 {c:.3f} ms p99 {figures['coexist']['p99_ms']:.3f} | minimal raw {r:.3f}, "
-          f"parsed {p:.3f} | ratio {c / r:.2f} / {c / p:.2f} | engine alone {e:.3f} ms | "
-          f"without engine {(c - e) / p:.2f}")
-    load = figures["load_16_clients"]
-    print(f"16 clients: {load['requests_per_s']:.0f} req/s (minimal parsed "
-          f"{figures['load_16_clients_minimal_parsed']['requests_per_s']:.0f}), p99 {load['p99_ms']:.2f} ms;"
-          f" batch of 64: {figures['batch_64']['observations_per_s']:.0f} obs/s")
+    return figures
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    figures = {
+        "cooking_3_others_histories": _case("cooking", 3, True, COOKING_RIGHT_GOALS, with_load=True),
+        "foraging_1_other_known_goal": _case("foraging", 1, False, None, with_load=False),
+    }
+    write_result("rest", figures, target={"ratio_p50_vs_minimal_max": 1.3}, cases={
+        "cooking_3_others_histories": "1 focal, 3 others with histories (GI runs), 4 interaction goals",
+        "foraging_1_other_known_goal": "1 focal, 1 other whose goal is known: 512 floats of payload"})
+    for name, f in figures.items():
+        c, r, p, e = (f["coexist"]["p50_ms"], f["minimal_raw"]["p50_ms"], f["minimal_parsed"]["p50_ms"],
+                      f["engine_in_process"]["p50_ms"])
+        print(f"{name}: /v1/act p50 {c:.3f} ms p99 {f['coexist']['p99_ms']:.3f} | minimal raw {r:.3f}, "
+              f"parsed {p:.3f} | ratio {c / r:.2f} / {c / p:.2f} | engine alone {e:.3f} ms | "
+              f"without engine {(c - e) / p:.2f} | "
+              f"batch of 64: {f['batch_64']['observations_per_s']:.0f} obs/s")
+        if "load_16_clients" in f:
+            load = f["load_16_clients"]
+            minimal_rps = f["load_16_clients_minimal_parsed"]["requests_per_s"]
+            print(f"  16 clients: {load['requests_per_s']:.0f} req/s (minimal parsed {minimal_rps:.0f}), "
+                  f"p99 {load['p99_ms']:.2f} ms")
 
 
 if __name__ == "__main__":
