@@ -1,0 +1,9 @@
+"""The operator's web console at ``/ui``: store, training curves, evaluations, audit, a live episode.
+
+Server-rendered HTML with one small hand-written script (the live episode); charts are SVG drawn
+on the server. Everything ships in this package: nothing is fetched from elsewhere at run time.
+"""
+
+from service.ui.routes import ConsoleSettings, console_router
+
+__all__ = ["ConsoleSettings", "console_router"]
