@@ -209,6 +209,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
         return await batch_run(request)
 
     app.include_router(registry_router(engine.store, auth, settings.max_upload_bytes))
+    app.include_router(__import__("service.ui", fromlist=["console_router"]).console_router(engine, auth))
 
     @app.get("/healthz", summary="Liveness")
     async def healthz() -> dict[str, str]:
