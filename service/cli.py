@@ -13,7 +13,7 @@ from policy_store.cli import app as store_app
 from policy_store.cli import token_app
 from service.policies_cli import app as policies_app
 from trainer.cli import env_app, train_plan
-from trainer.evaluate_cli import evaluate_command
+from trainer.evaluate_cli import evaluate_command, results_command
 
 app = typer.Typer(
     name="coexist",
@@ -27,6 +27,7 @@ app.add_typer(policies_app, name="policies")
 app.add_typer(env_app, name="env")
 app.command("train")(train_plan)
 app.command("evaluate")(evaluate_command)
+app.command("results")(results_command)
 
 
 @app.command()

@@ -77,3 +77,25 @@ def evaluate_command(
         store.close()
     ev.write_report(out, sc, results, extra={"via": via, "wall_seconds": seconds})
     typer.echo(f"{len(results)} episodes in {seconds:.1f} s; report in {out / 'report.md'}")
+
+
+def results_command(
+    zoo: Annotated[Path, typer.Option(help="A zoo directory (coexist store export).")] = Path("zoo"),
+    out: Annotated[Path, typer.Option(help="The Markdown report; figures go beside it.")
+                   ] = Path("docs/results.md"),
+    episodes: Annotated[int, typer.Option(help="Episodes per combination per seed.")] = 20,
+    seeds: Annotated[str, typer.Option(help="Evaluation seeds.")] = "0,1,2,3,4",
+    env: Annotated[list[str] | None, typer.Option("--env", help="Only these environments.")] = None,
+) -> None:
+    """Regenerate the paper's findings from a zoo (docs/results.md)."""
+    from policy_store.errors import StoreError
+    from trainer.results import generate
+
+    try:
+        findings = generate(zoo, out, episodes=episodes, seeds=tuple(int(s) for s in seeds.split(",")),
+                            environments=tuple(env) if env else None)
+    except (ValueError, StoreError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    held = sum(f.holds is True for f in findings)
+    typer.echo(f"{held} of {len(findings)} findings reproduced; report in {out}")

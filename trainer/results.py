@@ -1,0 +1,155 @@
+"""`coexist results`: the paper's findings re-measured on a zoo, written to one Markdown file.
+
+One command regenerates ``docs/results.md``: the zoo is imported into a temporary store, each
+environment it holds is evaluated in the paper's scenarios (cooking with 2, 3 and 4 agents,
+particle and foraging with 2 and 5) with every method whose policies exist, and each finding of
+the paper is checked against the measured figures and reported as measured — reproduced or not.
+Nothing here is tuned to the expected answer: the scenarios, seeds and episode counts are fixed
+below and written into the report.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from policy_store.entities import JOINT_GOAL_SEPARATOR
+from policy_store.store import PolicyStore
+from policy_store.zoo import import_zoo
+from trainer.evaluate import METHODS, Scenario, evaluate, write_report
+
+# Goal combinations per (environment, agents): agent_0 (the focal agent) first. Cooking's left room
+# cooks the first three recipes, its right room the other four (ENVIRONMENTS.md).
+COMBINATIONS: dict[tuple[str, int], tuple[tuple[str, ...], ...]] = {
+    ("cooking", 2): (("tomato_lettuce", "bread_carrot"), ("cucumber_onion", "bread_banana"),
+                     ("apple_watermelon", "bread_pepper")),
+    ("cooking", 3): (("tomato_lettuce", "bread_carrot", "bread_banana"),
+                     ("cucumber_onion", "bread_pepper", "bread_tomato")),
+    ("cooking", 4): (("tomato_lettuce", "bread_carrot", "bread_banana", "bread_pepper"),),
+    ("particle", 2): (("a0", "e4"), ("c2", "b1"), ("d3", "a4")),
+    ("particle", 5): (("b1", "c3", "d0", "a4", "e2"),),
+    ("foraging", 2): (("collect_food", "collect_food"),),
+    ("foraging", 5): (("collect_food",) * 5,),
+}
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One claim of the paper and what was measured."""
+
+    claim: str
+    scenario: str
+    holds: bool | None
+    figures: str
+
+
+def _available(store: PolicyStore, env: str, combo: tuple[str, ...]) -> list[str]:
+    """The methods whose policies the store holds for this combination."""
+    names = {p.name for p in store.list_policies(env=env)}
+    need_task = all(f"{env}/task/{g}" in names for g in combo)
+    if not need_task:
+        return []
+    methods = ["task"]
+    others_ok = any(f"{env}/interaction/{g}" in names for g in combo[1:])
+    if others_ok and f"{env}/goal_inference" in names:
+        methods += ["entropy", "equal"]
+    if others_ok:
+        methods.append("perfect_gi")
+    if f"{env}/joint/{JOINT_GOAL_SEPARATOR.join(combo)}" in names:
+        methods.append("joint")
+    return [m for m in METHODS if m in methods]
+
+
+def _stat(summary: dict[str, Any], method: str, metric: str) -> tuple[float, float]:
+    s = summary.get(method, {}).get(metric)
+    return (math.nan, math.nan) if s is None else (s["mean"], s["ci95"])
+
+
+def _findings(env: str, agents: int, summary: dict[str, Any]) -> list[Finding]:
+    name = f"{env}, {agents} agents"
+    out = []
+
+    def cmp(claim: str, a: str, b: str, metric: str, better: bool = True) -> None:
+        (ma, ca), (mb, cb) = _stat(summary, a, metric), _stat(summary, b, metric)
+        if math.isnan(ma) or math.isnan(mb):
+            out.append(Finding(claim, name, None, "not measured (policies missing)"))
+            return
+        holds = ma > mb if better else abs(ma - mb) <= 0.05
+        out.append(Finding(claim, name, holds, f"{a} {ma:.2f} ± {ca:.2f} vs {b} {mb:.2f} ± {cb:.2f}"))
+
+    if env in ("cooking", "particle"):
+        cmp("entropy blending raises the others' completion over task only", "entropy", "task",
+            "others_completed")
+        cmp("entropy blending raises the team reward over task only", "entropy", "task", "team_reward")
+        cmp("the focal agent's completion stays within 5 points of task only", "entropy", "task",
+            "focal_completed", better=False)
+        cmp("entropy weighting beats equal weighting (team reward)", "entropy", "equal", "team_reward")
+    if env == "foraging":
+        (me, ce), (mq, cq) = _stat(summary, "entropy", "team_reward"), _stat(summary, "equal", "team_reward")
+        tie = None if math.isnan(me) or math.isnan(mq) else abs(me - mq) <= max(ce, cq, 1e-9)
+        out.append(Finding("entropy and equal weighting tie in foraging", name, tie,
+                           f"entropy {me:.2f} ± {ce:.2f} vs equal {mq:.2f} ± {cq:.2f}"))
+    if env == "cooking":
+        cmp("blending beats the joint learner (team reward)", "entropy", "joint", "team_reward")
+    curve = summary.get("entropy", {}).get("gi_accuracy_by_time")
+    if curve:
+        points = [c for c in curve if c is not None]
+        rises = len(points) >= 2 and points[-1] > points[0]
+        out.append(Finding("goal-inference accuracy rises over the episode", name, rises,
+                           f"first bin {points[0]:.2f} → last bin {points[-1]:.2f}" if points else "–"))
+    return out
+
+
+def _training_seeds(store: PolicyStore, env: str) -> int:
+    seeds = {v.metadata.get("seed") for v in store.list_versions(env=env, limit=1000).items}
+    return len({s for s in seeds if s is not None}) or 0
+
+
+def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...] = (0, 1, 2, 3, 4),
+             environments: tuple[str, ...] | None = None) -> list[Finding]:
+    """Evaluate the zoo and write ``out`` (Markdown) with its figures beside it; the findings."""
+    figures_dir = out.parent / "results"
+    findings: list[Finding] = []
+    sections: list[str] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        store = PolicyStore.open(f"sqlite:///{tmp}/zoo.sqlite", f"{tmp}/artifacts", check_schema=False)
+        store.upgrade()
+        import_zoo(store, zoo, actor="results")
+        present = {e.name for e in store.list_environments()}
+        for (env, agents), combos in COMBINATIONS.items():
+            if env not in present or (environments and env not in environments):
+                continue
+            runnable = [(c, _available(store, env, c)) for c in combos]
+            runnable = [(c, m) for c, m in runnable if m]
+            if not runnable:
+                sections.append(f"### {env}, {agents} agents\n\nNot evaluated: the zoo lacks its policies.\n")
+                continue
+            methods = [m for m in METHODS if all(m in ms for _, ms in runnable)]
+            options: dict[str, Any] = {"scenario": "interaction"} if env == "cooking" else {}
+            scenario = Scenario(env, agents, tuple(c for c, _ in runnable), options)
+            results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
+            target = figures_dir / f"{env}-{agents}"
+            summary = write_report(target, scenario, results)
+            findings += _findings(env, agents, summary)
+            rel = target.relative_to(out.parent)
+            table = (target / "report.md").read_text().split("\n", 3)[3]
+            sections.append(f"### {env}, {agents} agents\n\nTraining seeds: "
+                            f"{_training_seeds(store, env)}; evaluation seeds: {len(seeds)}; "
+                            f"{episodes} episodes per combination per seed.\n\n"
+                            + table.replace("](", f"]({rel}/"))
+        store.close()
+    seed_list = ", ".join(map(str, seeds))
+    lines = ["# Results: the paper's findings on our environments", "",
+             "Regenerate with `coexist results --zoo zoo --out docs/results.md` "
+             f"(episodes per combination per seed: {episodes}; evaluation seeds: {seed_list}).",
+             "Figures are means over evaluation seeds ± the half-width of a 95% interval.", "",
+             "## Findings", "", "| claim | scenario | reproduced | measured |", "|---|---|---|---|"]
+    for f in findings:
+        verdict = {True: "yes", False: "**no**", None: "not measured"}[f.holds]
+        lines.append(f"| {f.claim} | {f.scenario} | {verdict} | {f.figures} |")
+    lines += ["", "## Scenarios", "", *sections]
+    out.write_text("\n".join(lines) + "\n")
+    return findings
