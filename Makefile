@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test bench lint proto clean
+.PHONY: install demo test bench lint proto clean fuzz
 
 install: $(STAMP)
 
@@ -26,6 +26,12 @@ test: install
 
 bench: install
 	$(BIN)/python -m benchmarks.run
+
+# Schemathesis against a running `coexist serve`, every route (tests/deploy/fuzz.py); the default
+# size sends well over 2,000 requests, `make test` runs a small one.
+FUZZ_EXAMPLES ?= 100
+fuzz: install
+	$(BIN)/python -m tests.deploy.fuzz --examples $(FUZZ_EXAMPLES)
 
 lint: install
 	$(BIN)/ruff check policy_store service trainer tests benchmarks
