@@ -21,8 +21,16 @@ $(STAMP): pyproject.toml
 demo: install
 	$(BIN)/python -m service.demo
 
-test: install
+test: install browser
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# Headless Chromium and its driver for the console's browser tests (tests/ui): apt-get only when missing.
+browser:
+	@if [ ! -x /usr/bin/chromium ]; then \
+		SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+		($$SUDO apt-get update && $$SUDO apt-get install -y chromium chromium-driver) \
+		|| echo "make browser: could not install Chromium; the browser tests (tests/ui) will skip"; \
+	fi
 
 bench: install
 	$(BIN)/python -m benchmarks.run
