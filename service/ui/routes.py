@@ -351,13 +351,13 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
 
         def build(_: Session) -> str:
             found = reports.find_reports(settings.reports_dir)
-            if not found:
-                return (f'<p class="muted">no evaluation report under <code>{e(settings.reports_dir)}</code> '
-                        "(COEXIST_REPORTS_DIR); <code>coexist evaluate</code> writes them</p>")
             names = {r.name for r in found}
             unknown = [c for c in chosen if c not in names]
             if unknown:
                 raise NotFoundError(f"no report {unknown[0]!r} under {settings.reports_dir}", "run")
+            if not found:
+                return (f'<p class="muted">no evaluation report under <code>{e(settings.reports_dir)}</code> '
+                        "(COEXIST_REPORTS_DIR); <code>coexist evaluate</code> writes them</p>")
             shown = [r for r in found if r.name in chosen] if chosen else found[:2]
             boxes = "".join(
                 f'<label><input type="checkbox" name="run" value="{e(r.name)}"'
@@ -564,23 +564,22 @@ _LIVE = """
  step <b id="step-count">–</b> · <span id="status">no episode</span>
 </div>
 <div class="live">
- <div class="world"><img id="frame" alt="the grid world"></div>
- <div>
+ <div class="world"><img id="frame" alt="the grid world">
   <h2>Task weight w<sub>t</sub>: <span id="task-weight" class="mono">–</span></h2>
+  <p class="muted">w<sub>t</sub> = 1 − H(π<sub>t</sub>) / log |A| at each step
+   (0 at the bottom, 1 at the top)</p>
   <svg id="task-weight-history" width="300" height="60" viewBox="0 0 300 60"></svg>
+ </div>
+ <div>
   <h2>Agents</h2>
   <table><thead><tr><th>agent</th><th>goal</th><th>last action</th><th>return</th></tr></thead>
   <tbody id="actions"></tbody></table>
+  <h2>Per-goal weights and goal probabilities</h2>
+  <table><thead><tr><th>other</th><th>goal</th><th>p(goal)</th><th></th><th>weight ŵ</th><th></th></tr>
+  </thead><tbody id="weights"></tbody></table>
+  <p class="muted" id="no-others" hidden>no other agent: the task policy acts alone</p>
   <h2>Blended action distribution</h2>
   <table><thead><tr><th>action</th><th>probability</th></tr></thead><tbody id="probs"></tbody></table>
  </div>
- <div>
-  <h2>Per-goal weights and goal probabilities</h2>
-  <table><thead><tr><th>other</th><th>goal</th><th>p(goal)</th><th></th><th>weight ŵ</th><th></th></tr>
-  </thead>
-  <tbody id="weights"></tbody></table>
-  <p class="muted" id="no-others" hidden>no other agent: the task policy acts alone</p>
- </div>
-</div>
 </div>
 """

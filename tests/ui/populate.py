@@ -33,6 +33,21 @@ def _random_policy(store: PolicyStore, kind: str, goal: str, seed: int, spec_env
                    metadata={"note": "random weights for the console tests"})
 
 
+def register_cooking(store: PolicyStore) -> None:
+    """The cooking environment, a task policy for agent_0's recipe, a GI model and the right room's
+    interaction policies — random weights, all aliased production."""
+    from trainer import envs
+    from trainer.envs.cooking import RIGHT_GOALS
+
+    cooking = envs.make("cooking").spec().as_dict()
+    store.register_environment(cooking["name"], cooking["observation_shapes"], cooking["action_count"],
+                               cooking["goals"], cooking["options"], actor="console-tests")
+    _random_policy(store, "task", FOCAL_GOAL, 1, cooking)
+    _random_policy(store, "goal_inference", "", 2, cooking)
+    for i, goal in enumerate(RIGHT_GOALS):
+        _random_policy(store, "interaction", goal, 10 + i, cooking)
+
+
 def populate(root: Path) -> dict[str, str]:
     """Train the tiny plan into a fresh store under ``root``, add cooking policies, reports and tokens.
 
@@ -44,19 +59,11 @@ def populate(root: Path) -> dict[str, str]:
                    capture_output=True)
     subprocess.run([sys.executable, "-m", "service.cli", "train", str(REPO / "trainer/plans/tiny.toml")],
                    env=env, cwd=root, check=True, capture_output=True)
-    from trainer import envs
-    from trainer.envs.cooking import RIGHT_GOALS
     from trainer.evaluate import EpisodeResult, Scenario, write_report
 
     store = PolicyStore.open(env["COEXIST_DATABASE_URL"], env["COEXIST_ARTIFACT_ROOT"])
     try:
-        cooking = envs.make("cooking").spec().as_dict()
-        store.register_environment(cooking["name"], cooking["observation_shapes"], cooking["action_count"],
-                                   cooking["goals"], cooking["options"], actor="console-tests")
-        _random_policy(store, "task", FOCAL_GOAL, 1, cooking)
-        _random_policy(store, "goal_inference", "", 2, cooking)
-        for i, goal in enumerate(RIGHT_GOALS):
-            _random_policy(store, "interaction", goal, 10 + i, cooking)
+        register_cooking(store)
         # A second version of one freshly trained policy (its weights nudged): an alias to move.
         first = store.load("particle/task/a0@1")
         nudged = {k: v + np.float32(1e-3) for k, v in first.tensors.items()}

@@ -1,0 +1,173 @@
+"""The console's routes in process (no browser): scopes, bad input as clear 4xx, live-episode bounds."""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from policy_store.store import PolicyStore
+from service.engine import Engine
+from service.rest.app import create_app
+from service.ui import ConsoleSettings
+from service.ui.episodes import LiveEpisodes
+from service.ui.reports import figure_path, find_reports
+from tests.ui.populate import register_cooking
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PolicyStore]:
+    root = tmp_path_factory.mktemp("routes")
+    st = PolicyStore.open(f"sqlite:///{root / 's.sqlite'}", str(root / "art"), check_schema=False)
+    st.upgrade()
+    register_cooking(st)
+    yield st
+    st.close()
+
+
+@pytest.fixture(scope="module")
+def tokens(store: PolicyStore) -> dict[str, str]:
+    return {name: store.create_token(name, scopes, actor="t")[1]
+            for name, scopes in (("r", ["read"]), ("w", ["read", "write"]), ("i", ["infer"]))}
+
+
+@pytest.fixture
+def client(store: PolicyStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[TestClient]:
+    monkeypatch.setenv("COEXIST_REPORTS_DIR", str(tmp_path / "reports"))
+    with TestClient(create_app(Engine(store), require_infer_token=True)) as c:
+        yield c
+
+
+def bearer(secret: str) -> dict[str, str]:
+    return {"authorization": f"Bearer {secret}"}
+
+
+def test_pages_need_read_and_sign_in_keeps_the_token_in_an_httponly_cookie(
+        client: TestClient, tokens: dict[str, str]) -> None:
+    assert client.get("/ui/policies").status_code == 401
+    assert client.get("/ui/policies", headers=bearer(tokens["i"])).status_code == 403  # infer only
+    bad = client.post("/ui/login", data={"token": "cx_nope"})
+    assert bad.status_code == 401 and "valid bearer token" in bad.text
+    ok = client.post("/ui/login", data={"token": tokens["r"], "next": "https://evil.example/"},
+                     follow_redirects=False)
+    assert ok.status_code == 303 and ok.headers["location"] == "/ui"  # no redirect off the console
+    cookie = ok.headers["set-cookie"].lower()
+    assert "httponly" in cookie and "samesite=strict" in cookie and "path=/ui" in cookie
+    page = client.get("/ui/policies")
+    assert page.status_code == 200 and "cooking/task/cucumber_onion" in page.text
+
+
+@pytest.mark.parametrize(("path", "status", "field"), [
+    ("/ui/version/not-a-ref", 422, "ref"),
+    ("/ui/version/cooking/task/cucumber_onion@99", 404, "ref"),
+    ("/ui/policy/cooking/task/nope", 404, "policy"),
+    ("/ui/audit?limit=0", 422, "limit"),
+    ("/ui/audit?page_token=garbage", 422, None),
+    ("/ui/policies?kind=bogus", 422, None),
+    ("/ui/reports?run=../../etc", 404, "run"),
+])
+def test_bad_input_is_a_clear_error_page_never_a_500(client: TestClient, tokens: dict[str, str], path: str,
+                                                      status: int, field: str | None) -> None:
+    answer = client.get(path, headers=bearer(tokens["r"]))
+    assert answer.status_code == status, answer.text
+    assert 'role="alert"' in answer.text
+    if field:
+        assert f"<code>{field}</code>" in answer.text
+
+
+def test_alias_moves_need_write_the_session_form_field_and_a_current_expectation(
+        client: TestClient, store: PolicyStore, tokens: dict[str, str]) -> None:
+    policy = "cooking/task/cucumber_onion"
+    page = f"/ui/move/{policy}?alias=staging&version=1"
+    assert client.get(page, headers=bearer(tokens["r"])).status_code == 403
+    form = client.get(page, headers=bearer(tokens["w"]))
+    assert form.status_code == 200
+    csrf = re.search(r'name="csrf" value="(\w+)"', form.text)
+    assert csrf is not None
+    fields = {"alias": "staging", "version": "1", "expected_version": "0"}
+    forged = client.post(f"/ui/move/{policy}", headers=bearer(tokens["w"]), data={**fields, "csrf": "0" * 32})
+    assert forged.status_code == 403 and "csrf" in forged.text
+    moved = client.post(f"/ui/move/{policy}", headers=bearer(tokens["w"]), data={**fields, "csrf": csrf[1]},
+                        follow_redirects=False)
+    assert moved.status_code == 303
+    assert store.resolve(policy, "staging").number == 1
+    again = client.post(f"/ui/move/{policy}", headers=bearer(tokens["w"]), data={**fields, "csrf": csrf[1]})
+    assert again.status_code == 409 and "expected absent" in again.text
+    bad = client.post(f"/ui/move/{policy}", headers=bearer(tokens["w"]),
+                      data={**fields, "version": "x", "csrf": csrf[1]})
+    assert bad.status_code == 422 and "<code>version</code>" in bad.text
+    zero = client.get(f"/ui/move/{policy}?alias=staging&version=0", headers=bearer(tokens["w"]))
+    assert zero.status_code == 422
+
+
+def test_live_episode_needs_infer_when_required_and_validates_its_body(
+        client: TestClient, tokens: dict[str, str]) -> None:
+    body = {"env": "cooking", "n_agents": 2, "method": "perfect_gi", "seed": 3}
+    assert client.post("/ui/api/episodes", json=body).status_code == 401
+    for bad, field in [({**body, "env": "nowhere"}, "env"), ({**body, "n_agents": 7}, "n_agents"),
+                       ({**body, "n_agents": True}, "n_agents"), ({**body, "method": "joint"}, "method"),
+                       ({**body, "goals": ["cucumber_onion"]}, "goals"),
+                       ({**body, "goals": ["cucumber_onion", "soup"]}, "goals"),
+                       ({**body, "seed": "1"}, "seed")]:
+        answer = client.post("/ui/api/episodes", json=bad, headers=bearer(tokens["i"]))
+        assert answer.status_code == 422 and answer.json()["field"] == field, (bad, answer.text)
+    raw = client.post("/ui/api/episodes", content=b"{", headers={**bearer(tokens["i"]),
+                                                                "content-type": "application/json"})
+    assert raw.status_code == 422 and raw.json()["field"] == "body"
+    created = client.post("/ui/api/episodes", json=body, headers=bearer(tokens["i"]))
+    assert created.status_code == 201
+    state = created.json()
+    assert state["goals"]["agent_0"] == "cucumber_onion"
+    assert state["frame"].startswith("data:image/png;base64,")
+    step = client.post(f"/ui/api/episodes/{state['id']}/step", headers=bearer(tokens["i"])).json()
+    assert step["t"] == 1 and 0.0 <= step["task_weight"] <= 1.0
+    (other,) = step["others"]
+    truth = state["goals"]["agent_1"]
+    assert other["goal_probs"][truth] == pytest.approx(1.0)  # perfect_gi: told the true goal
+    assert sum(other["weights"].values()) == pytest.approx(1.0)
+    assert client.delete(f"/ui/api/episodes/{state['id']}", headers=bearer(tokens["i"])).status_code == 204
+    gone = client.post(f"/ui/api/episodes/{state['id']}/step", headers=bearer(tokens["i"]))
+    assert gone.status_code == 404 and gone.json()["field"] == "episode"
+
+
+def test_live_episodes_are_bounded_and_time_out(store: PolicyStore) -> None:
+    live = LiveEpisodes(Engine(store), capacity=2, idle_s=0.2)
+    first, _ = live.create("cooking", 1, "task", None, 0)
+    live.create("cooking", 1, "task", None, 1)
+    with pytest.raises(Exception, match="2 live episodes are running") as full:
+        live.create("cooking", 1, "task", None, 2)
+    assert getattr(full.value, "status", None) == 503
+    assert live.step(first.id)["t"] == 1
+    time.sleep(0.3)
+    live.create("cooking", 1, "task", None, 3)  # the idle two were closed
+    assert len(live) == 1
+
+
+def test_reports_are_found_and_figures_cannot_leave_the_root(tmp_path: Path) -> None:
+    (tmp_path / "a" / "run1").mkdir(parents=True)
+    (tmp_path / "a" / "run1" / "results.json").write_text('{"scenario": {"env": "cooking"}, "summary": {}}')
+    (tmp_path / "a" / "run1" / "reward.png").write_bytes(b"\x89PNG")
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "results.json").write_text("{")
+    (tmp_path / "secret.png").write_bytes(b"\x89PNG")
+    found = {r.name: r for r in find_reports(tmp_path)}
+    assert set(found) == {"a/run1", "broken"}
+    assert found["a/run1"].figures == ("reward.png",) and found["broken"].error
+    assert figure_path(tmp_path, "a/run1", "reward.png") == (tmp_path / "a/run1/reward.png").resolve()
+    assert figure_path(tmp_path, "a/run1", "../../secret.png") is None
+    assert figure_path(tmp_path, "..", "secret.png") is None
+    assert figure_path(tmp_path, ".", "secret.png") is None  # no results.json beside it
+
+
+def test_console_settings_come_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COEXIST_REPORTS_DIR", "/nowhere")
+    monkeypatch.setenv("COEXIST_CONSOLE_LIVE_EPISODES", "3")
+    settings = ConsoleSettings()
+    assert settings.reports_dir == Path("/nowhere") and settings.console_live_episodes == 3
+    monkeypatch.setenv("COEXIST_CONSOLE_LIVE_EPISODES", "0")
+    with pytest.raises(ValueError, match="console_live_episodes"):
+        ConsoleSettings()
