@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test bench lint proto clean fuzz
+.PHONY: install demo test bench lint proto clean fuzz browser
 
 install: $(STAMP)
 
