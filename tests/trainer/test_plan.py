@@ -55,6 +55,16 @@ def test_every_shipped_plan_parses_into_the_papers_graph() -> None:
                 assert plan.depends[job.id] and all(d.startswith("task/") for d in plan.depends[job.id])
 
 
+def test_every_plan_file_in_the_repo_parses() -> None:
+    plans = sorted((ROOT / "trainer" / "plans").glob("*.toml"))
+    assert {p.stem for p in plans} >= {"cooking", "cooking-short", "particle", "particle-scaling", "foraging"}
+    for path in plans:
+        assert load_plan(path).jobs
+    short = load_plan(ROOT / "trainer" / "plans" / "cooking-short.toml")
+    task = next(j for j in short.jobs if j.kind == "task")
+    assert task.episodes == 400 and task.ppo["entropy_anneal_steps"] == 267  # two thirds, as 4000 of 6000
+
+
 def test_tiny_plan_end_to_end_then_everything_is_skipped(database_url: str, tmp_path: Path) -> None:
     store = _store(database_url, tmp_path)
     report = _run(database_url, tmp_path)

@@ -1,0 +1,42 @@
+"""The training report's evaluation on the tiny plan: every job found, figures reproducible."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from policy_store.store import PolicyStore
+from trainer.evaluate_training import evaluate_plan, main
+from trainer.plan import InlineExecutor, load_plan, run_plan
+
+TINY = Path(__file__).resolve().parents[2] / "trainer" / "plans" / "tiny.toml"
+
+
+def test_the_tiny_plans_policies_are_evaluated_reproducibly(tmp_path: Path) -> None:
+    url, artifacts = f"sqlite:///{tmp_path}/s.sqlite", str(tmp_path / "artifacts")
+    store = PolicyStore.open(url, artifacts, check_schema=False)
+    store.upgrade()
+    plan = load_plan(TINY)
+    assert run_plan(plan, database_url=url, artifact_root=artifacts, executor=InlineExecutor(),
+                    out_dir=tmp_path / "run").ok
+
+    figures = evaluate_plan(plan, store, episodes=4)
+    assert figures["missing"] == []
+    assert set(figures["task"]) == {"a0", "e4"} and set(figures["interaction"]) == {"a0"}
+    for result in figures["task"].values():
+        for mode in ("sampled", "greedy"):
+            assert result[mode]["mean_length"] == 10  # tiny's max_steps: particle episodes run to the limit
+            assert 0.0 <= result[mode]["completion_rate"] <= 1.0
+    helped = figures["interaction"]["a0"]
+    assert helped["partner"] == "particle/task/a0@1"
+    assert helped["return_gain"] == helped["helped"]["mean_return"] - helped["alone"]["mean_return"]
+    assert len(figures["goal_inference"]["accuracy_by_time"]) == 10
+    assert set(figures["wall_time_s_by_kind"]) == {"task", "goal_inference", "interaction", "joint"}
+    assert figures["joint"]["e4+a0"]["training_cost"]["env_steps"] == 100
+    assert evaluate_plan(plan, store, episodes=4) == figures  # seeded: the same figures again
+    store.close()
+
+    out = tmp_path / "eval.json"
+    main([str(TINY), "--database-url", url, "--artifact-root", artifacts, "--episodes", "4",
+          "--out", str(out)])
+    assert json.loads(out.read_text())["aggregate"] == figures["aggregate"]
