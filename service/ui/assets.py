@@ -32,6 +32,7 @@ form.filters, form.card, .card { background: #fff; border: 1px solid var(--line)
                                  margin: 8px 0; }
 label { margin-right: 10px; }
 input, select, button { font: inherit; padding: 3px 6px; }
+input[type=number] { width: 5.5em; }
 button { cursor: pointer; border: 1px solid #9aa8b8; background: #fff; border-radius: 3px; }
 button.primary { background: var(--accent); color: #fff; border-color: var(--accent); }
 button.danger { background: var(--bad); color: #fff; border-color: var(--bad); }

@@ -38,7 +38,8 @@ def table(headers: Sequence[str], rows: Iterable[Sequence[str]], *, cls: str = "
     if not body:
         return f'<p class="muted">{e(empty)}</p>'
     head = "".join(f"<th>{e(h)}</th>" for h in headers)
-    return f'<table class="{e(cls)}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+    thead = f"<thead><tr>{head}</tr></thead>" if any(headers) else ""
+    return f'<table class="{e(cls)}">{thead}<tbody>{body}</tbody></table>'
 
 
 def pretty_json(value: Any) -> str:

@@ -19,6 +19,7 @@ from typing import Any
 
 import orjson
 from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -439,7 +440,8 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
         env_name, method = body.get("env", ""), body.get("method", "entropy")
         if not isinstance(env_name, str) or not isinstance(method, str):
             raise InvalidRequestError("env and method must be strings", "env")
-        _, state = live.create(env_name, n_agents, method, goals, seed)
+        # Building the world and its first frame is CPU work: keep it off the event loop.
+        _, state = await run_in_threadpool(live.create, env_name, n_agents, method, goals, seed)
         return _json(state, 201)
 
     @ui.post("/api/episodes/{episode_id}/step")

@@ -139,6 +139,7 @@ def test_pages_need_a_token_and_list_the_fresh_policy_with_its_curves(
     browser.find_element(By.LINK_TEXT, "particle/interaction/a0").click()
     lineage = browser.find_element(By.CSS_SELECTOR, "table.versions").text
     assert "particle/task/a0@1" in lineage  # trained against the task policy, as a link
+    shot(browser, "lineage")
     browser.find_element(By.LINK_TEXT, "particle/task/a0@1").click()
     charts = browser.find_elements(By.CSS_SELECTOR, "#curves figure.chart")
     titles = [c.get_attribute("data-chart") for c in charts]
