@@ -97,6 +97,9 @@ class LiveEpisodes:
         declared = self.engine.environment(env_name)  # 404 when the store does not know it
         rng = np.random.default_rng(seed)
         goals = self._goals(env_name, declared.goals, n_agents, goals, rng)
+        if not self._has_task_policy(env_name, goals[0]):
+            raise NotFoundError(f"no {self.engine.settings.default_alias!r} task policy for agent_0's goal "
+                                f"{goals[0]!r} in {env_name}: register one, or pick another goal", "goals")
         options: dict[str, Any] = {"n_agents": n_agents, "goals": goals, "render_mode": "rgb_array"}
         if env_name == "cooking" and n_agents > 1:
             options["scenario"] = "interaction"

@@ -284,7 +284,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
                  "<br>".join(link(url("version", r), r) for r in v.trained_against) or "–"],
                 ["deprecated", e(f"{when(v.deprecated_at)}: {v.deprecation_reason or ''}")
                  if v.deprecated else "no"],
-                ["download", link(f"/v1/versions/{v.ref}/artifact", "safetensors (API, needs a read token)")],
+                ["weights", link(url("artifact", v.ref), "download (safetensors)")],
             ], cls="facts")
             curves = v.metadata.get("curves")
             drawn = charts.training_charts(curves) if isinstance(curves, dict) else []
@@ -294,6 +294,17 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
             return (facts + "<h2>Training curves</h2>" + figures + "<h2>Metadata</h2>" + pretty_json(meta)
                     + "<h2>Network spec</h2>" + pretty_json(v.spec))
         return render(request, f"Version {ref}", "/ui/policies", build)
+
+    @ui.get("/artifact/{ref:path}")
+    def artifact(request: Request, ref: str) -> Response:
+        """A version's weights, for a signed-in browser (the API's download needs a header)."""
+        Session(request, auth).require("read")
+        with _store_errors("ref"):
+            v = store.get_version(ref)
+            data = store.artifacts.get(v.digest)
+        return Response(data, media_type="application/octet-stream", headers={
+            "x-coexist-sha256": v.digest,
+            "content-disposition": f'attachment; filename="{v.ref.replace("/", "_")}.safetensors"'})
 
     # -- moving an alias (write) --------------------------------------------------------------------
 

@@ -172,6 +172,7 @@ def test_plays_ten_steps_of_a_cooking_episode_and_the_weights_change(
         served: dict[str, Any], browser: webdriver.Chrome) -> None:
     sign_in(browser, served["base"], served["tokens"]["reader"])
     browser.get(f"{served['base']}/ui/live")
+    browser.get_log("browser")  # reading the log empties it: only this page's messages from here on
     Select(browser.find_element(By.ID, "env")).select_by_visible_text("cooking")
     Select(browser.find_element(By.ID, "method")).select_by_visible_text("entropy")
     browser.find_element(By.ID, "start").click()
@@ -193,6 +194,8 @@ def test_plays_ten_steps_of_a_cooking_episode_and_the_weights_change(
     assert all(len(s) == 14 and sum(c == "–" for c in s) == 3 for s in seen)
     assert all(0.0 <= w <= 1.0 for w in task_weights)
     assert len(set(seen)) > 1, "the per-goal weights and goal probabilities never changed"
+    errors = [entry for entry in browser.get_log("browser") if entry["level"] == "SEVERE"]
+    assert not errors, errors  # no script error, no failed request
     shot(browser, "live")
     browser.find_element(By.ID, "play").click()
     wait.until(lambda d: int(d.find_element(By.ID, "step-count").text) >= 12)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import re
 import time
 from collections.abc import Iterator
@@ -59,6 +60,9 @@ def test_pages_need_read_and_sign_in_keeps_the_token_in_an_httponly_cookie(
     assert "httponly" in cookie and "samesite=strict" in cookie and "path=/ui" in cookie
     page = client.get("/ui/policies")
     assert page.status_code == 200 and "cooking/task/cucumber_onion" in page.text
+    weights = client.get("/ui/artifact/cooking/task/cucumber_onion@1")
+    assert weights.status_code == 200
+    assert hashlib.sha256(weights.content).hexdigest() == weights.headers["x-coexist-sha256"]
 
 
 @pytest.mark.parametrize(("path", "status", "field"), [
@@ -115,6 +119,9 @@ def test_live_episode_needs_infer_when_required_and_validates_its_body(
                        ({**body, "seed": "1"}, "seed")]:
         answer = client.post("/ui/api/episodes", json=bad, headers=bearer(tokens["i"]))
         assert answer.status_code == 422 and answer.json()["field"] == field, (bad, answer.text)
+    unserved = client.post("/ui/api/episodes", json={**body, "goals": ["tomato_lettuce", "bread_carrot"]},
+                           headers=bearer(tokens["i"]))
+    assert unserved.status_code == 404 and "task policy for agent_0's goal 'tomato_lettuce'" in unserved.text
     raw = client.post("/ui/api/episodes", content=b"{", headers={**bearer(tokens["i"]),
                                                                 "content-type": "application/json"})
     assert raw.status_code == 422 and raw.json()["field"] == "body"
