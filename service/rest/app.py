@@ -256,7 +256,9 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> Response:
         titles = {404: "Not found", 405: "Method not allowed"}
-        return problem(exc.status_code, titles.get(exc.status_code, "HTTP error"), str(exc.detail))
+        response = problem(exc.status_code, titles.get(exc.status_code, "HTTP error"), str(exc.detail))
+        response.headers.update(exc.headers or {})  # a 405 must say which methods are allowed (Allow)
+        return response
 
     @app.exception_handler(ServiceError)
     async def _service(_: Request, exc: ServiceError) -> Response:
