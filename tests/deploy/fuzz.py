@@ -7,7 +7,10 @@ an admin token so that every registry route is reachable). Schemathesis runs eve
 (examples, coverage, fuzzing, stateful) with all of its checks; the run fails on what the issue
 forbids — a 5xx (``not_a_server_error``) or a response that breaks its own schema
 (``response_schema_conformance``, ``response_headers_conformance``) — or on a route left
-untested, and reports the other checks' findings without failing on them. ``--examples 100``
+untested, and reports the other checks' findings without failing on them: statuses and
+problem+json bodies the registry routes do not declare, schema-valid requests the service rightly
+rejects (an unknown environment), ``Allow`` headers that list one route's methods where a path
+has two, and ``GET /v1/versions/{ref}/deprecate`` reaching ``GET /v1/versions/{ref:path}``. ``--examples 100``
 (the `make fuzz` default) sends well over 2,000 requests; the test suite runs a small size.
 """
 

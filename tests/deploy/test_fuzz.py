@@ -39,3 +39,25 @@ def test_summary_counts_server_errors(tmp_path: Path) -> None:
     assert summary["requests"] == 2 and summary["statuses"] == {"422": 1, "500": 1}
     assert summary["server_errors"] == ["POST http://x/v1/act -> 500"]
     assert summary["checks"]["not_a_server_error"] == {"failure": 1}
+
+
+def test_a_405_says_which_methods_are_allowed(tmp_path: Path) -> None:
+    # Found by the fuzzing (RFC 9110: a 405 carries Allow); the problem body stays as it was.
+    from fastapi.testclient import TestClient
+
+    from policy_store.store import PolicyStore
+    from service.engine import Engine
+    from service.rest import create_app
+    from tests.service.conftest import populate
+
+    store = PolicyStore.open(f"sqlite:///{tmp_path / 's.sqlite'}", str(tmp_path / "art"), check_schema=False)
+    try:
+        store.upgrade()
+        populate(store)
+        client = TestClient(create_app(Engine(store)))
+        r = client.request("TRACE", "/v1/act")
+        assert r.status_code == 405 and r.headers["allow"] == "POST"
+        assert r.headers["content-type"] == "application/problem+json"
+        assert r.json()["title"] == "Method not allowed"
+    finally:
+        store.close()
