@@ -122,6 +122,10 @@ class Engine:
     def __init__(self, store: PolicyStore, settings: ServiceSettings | None = None) -> None:
         self.store = store
         self.settings = settings or ServiceSettings()
+        # These networks are far too small for intra-op parallelism: on a busy machine a second
+        # torch thread that is not scheduled stalls every matmul (measured: 0.5 ms steps became
+        # 10 ms during an evaluation beside other work). The process serving an engine runs one.
+        torch.set_num_threads(self.settings.torch_threads)
         self.stats = EngineStats()
         self._cache = ByteLRU(self.settings.cache_bytes, self.stats)
         self._envs: dict[str, Environment] = {}

@@ -49,10 +49,7 @@ class ServeOptions:
 
 async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOptions) -> None:
     """Run until SIGTERM/SIGINT, then drain and return."""
-    import torch
-
-    torch.set_num_threads(settings.torch_threads)
-    engine = Engine(store, settings)
+    engine = Engine(store, settings)  # sets torch's intra-op threads (settings.torch_threads)
     engine.start()
     # Secure by default: off loopback, even the per-step endpoints need an infer token.
     loopback = options.rest_host in ("127.0.0.1", "localhost", "::1") or options.rest_host.startswith("127.")
