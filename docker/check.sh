@@ -34,7 +34,7 @@ secrets = compose.get("secrets") or {}
 if not services:
     problems.append("compose.yaml defines no services")
 COEXIST_IMAGES = ("coexist:", "${COEXIST_IMAGE", "${COEXIST_RAY_IMAGE")
-ALLOWED_OTHER_VARS = {"RAY_ADDRESS"}  # read by Ray itself, not a coexist setting
+ALLOWED_OTHER_VARS: set[str] = set()  # e.g. a variable read by Ray itself, not a coexist setting
 
 
 def default_of(text: str) -> str:

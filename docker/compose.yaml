@@ -4,7 +4,8 @@
 #
 #   docker compose -f docker/compose.yaml up -d --build        # the service
 #   docker compose -f docker/compose.yaml --profile ray up -d  # plus the Ray cluster
-#   docker compose -f docker/compose.yaml --profile ray run --rm train /plans/tiny.toml
+#   docker compose -f docker/compose.yaml --profile ray run --rm train /plans/tiny.toml \
+#       --ray-address ray-head:6379 --out /var/lib/coexist/runs
 #
 # Configuration comes only from COEXIST_* variables (set them in the shell or an .env file beside
 # this file) and from two secrets, files you create and never commit (docs/deploying.md):
@@ -104,7 +105,7 @@ services:
       dockerfile: docker/Dockerfile
       args:
         COEXIST_EXTRAS: postgres,distributed
-    entrypoint: ["ray"]
+    entrypoint: ["coexist-entrypoint", "--", "ray"]
     command: ["start", "--head", "--port=6379", "--dashboard-host=0.0.0.0", "--block"]
     environment:
       <<: *store-env
@@ -118,7 +119,7 @@ services:
   ray-worker:
     profiles: [ray]
     image: ${COEXIST_RAY_IMAGE:-coexist:ray}
-    entrypoint: ["ray"]
+    entrypoint: ["coexist-entrypoint", "--", "ray"]
     command: ["start", "--address=ray-head:6379", "--block"]
     environment:
       <<: *store-env
@@ -134,10 +135,11 @@ services:
     profiles: [ray]
     image: ${COEXIST_RAY_IMAGE:-coexist:ray}
     entrypoint: ["coexist-entrypoint", "train"]
-    command: ["/plans/tiny.toml", "--out", "/var/lib/coexist/runs", "--no-progress"]
+    # The plan's jobs run as Ray tasks on the cluster; each registers its versions in the store.
+    command: ["/plans/tiny.toml", "--ray-address", "${COEXIST_RAY_ADDRESS:-ray-head:6379}",
+              "--out", "/var/lib/coexist/runs", "--no-progress"]
     environment:
       <<: *store-env
-      RAY_ADDRESS: ray-head:6379
     secrets: [database_url]
     volumes:
       - artifacts:/var/lib/coexist/artifacts

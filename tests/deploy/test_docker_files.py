@@ -69,6 +69,21 @@ def test_check_script_catches_a_broken_compose_file(tmp_path: Path, old: str, ne
     assert complaint in result.stderr, result.stderr
 
 
+def test_entrypoint_turns_secret_files_into_coexist_variables(tmp_path: Path) -> None:
+    secret = tmp_path / "database_url"
+    secret.write_text("postgresql+psycopg://coexist:s3cret@postgres:5432/coexist\n")
+    env = {"PATH": os.environ["PATH"], "COEXIST_DATABASE_URL_FILE": str(secret)}
+    shown = subprocess.run([str(DOCKER / "entrypoint.sh"), "--", "sh", "-c",
+                            'echo "$COEXIST_DATABASE_URL|${COEXIST_DATABASE_URL_FILE:-unset}"'],
+                           env=env, capture_output=True, text=True, timeout=30)
+    assert shown.returncode == 0, shown.stderr
+    assert shown.stdout.strip() == "postgresql+psycopg://coexist:s3cret@postgres:5432/coexist|unset"
+    env["COEXIST_DATABASE_URL_FILE"] = str(tmp_path / "missing")
+    refused = subprocess.run([str(DOCKER / "entrypoint.sh"), "--", "true"], env=env,
+                             capture_output=True, text=True, timeout=30)
+    assert refused.returncode == 2 and "cannot be read" in refused.stderr
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("COEXIST_SKIP_BUILD_TEST") == "1",
                     reason="COEXIST_SKIP_BUILD_TEST=1: the image's build steps are not run")

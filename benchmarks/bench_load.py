@@ -1,0 +1,352 @@
+"""Load on loopback: p50/p99 latency and throughput of REST `/v1/act` and gRPC `ActStream` at 1, 16
+and 64 concurrent clients, for one replica and for two behind a load balancer.
+
+The case is the foraging one of bench_rest (one focal agent, one other whose goal is known: 512
+floats of payload), so the figures are about serving, not about the networks. Replicas are real
+`coexist serve` processes over one SQLite store (the per-step path reads no database: aliases are
+cached and polled). The load balancer is HAProxy when it is installed (`apt-get install haproxy`;
+HTTP/1.1 for REST, HTTP/2 per call for gRPC), otherwise a small asyncio TCP proxy of this file
+(round-robin per connection); the result names which. Clients are threads in two processes
+(one for a single client), each thread with its own connection: a REST client sends pre-encoded
+bodies with httpx, a gRPC client steps one `ActStream` episode with `GrpcClient.stream`.
+
+Everything shares the machine's 2 cores — replicas, the balancer and the clients — so the
+two-replica figures show what the balancer costs here more than what a second host would add.
+
+Run: ``.venv/bin/python -m benchmarks.run load`` (``COEXIST_BENCH_LOAD_S`` seconds per figure,
+default 5).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import multiprocessing as mp
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import percentiles, write_result
+
+REPO = Path(__file__).resolve().parent.parent
+LEVELS = (1, 16, 64)
+SECONDS = float(os.environ.get("COEXIST_BENCH_LOAD_S", "5"))
+ENV_NAME = "foraging"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_http(url: str, proc: subprocess.Popen[bytes] | None, timeout_s: float = 90) -> None:
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"{proc.args!r} exited {proc.returncode}")
+        try:
+            if httpx.get(url, timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{url} did not answer")
+        time.sleep(0.1)
+
+
+def _case_payloads() -> tuple[bytes, dict[str, Any]]:
+    """The REST body, and the same step for a stream (lists of floats)."""
+    import orjson
+
+    from benchmarks.fixtures import case_request
+    from trainer import envs
+
+    req = case_request(ENV_NAME, 1, history=False, as_lists=True)
+    known = envs.make(ENV_NAME).spec().goals[0]
+    body = {"env": req.env, "goal": req.goal, "observation": req.observation, "sample": True,
+            "others": [{"id": o.id, "observation": o.observation, "goal": known} for o in req.others]}
+    step = {"env": req.env, "goal": req.goal, "observation": req.observation,
+            "others": [{"id": o.id, "observation": o.observation, "goal": known} for o in req.others]}
+    return orjson.dumps(body), step
+
+
+# -- clients (run in child processes) -----------------------------------------------------------
+
+
+class _Start:
+    """Every client thread warms up, then all start measuring together (across processes)."""
+
+    def __init__(self, threads: int, ready: Any, go: Any, start_at: Any) -> None:
+        self.warm = threading.Barrier(threads + 1)
+        self.ready, self.go, self.start_at = ready, go, start_at
+
+    def wait(self) -> tuple[float, float]:
+        """(start, stop) wall times, once every client everywhere is warm."""
+        self.warm.wait(timeout=90)
+        self.go.wait(timeout=90)
+        return self.start_at.value, self.start_at.value + SECONDS
+
+
+def _rest_thread(url: str, body: bytes, start: _Start, out: list[float], errors: list[int]) -> None:
+    import httpx
+
+    headers = {"content-type": "application/json"}
+    with httpx.Client(timeout=30) as client:
+        try:
+            for _ in range(3):
+                client.post(url, content=body, headers=headers)
+        except httpx.HTTPError:
+            errors.append(1)  # counted; the thread still joins the start, or it would hold it up
+        start_at, stop_at = start.wait()
+        time.sleep(max(0.0, start_at - time.time()))
+        while time.time() < stop_at:
+            t0 = time.perf_counter()
+            try:
+                ok = client.post(url, content=body, headers=headers).status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            out.append(time.perf_counter() - t0)
+            if not ok:
+                errors.append(1)
+
+
+def _stream_thread(target: str, step: dict[str, Any], seed: int, start: _Start, out: list[float],
+                   errors: list[int]) -> None:
+    from service.grpc.client import GrpcClient, StreamAgent
+
+    others = [StreamAgent(o["id"], o["observation"], goal=o["goal"]) for o in step["others"]]
+    with GrpcClient(target, timeout=60) as client, \
+            client.stream(step["env"], step["goal"], sample=True, seed=seed) as episode:
+        try:
+            for _ in range(3):
+                episode.step(step["observation"], others)
+        except Exception:
+            errors.append(1)
+            start.wait()
+            return
+        start_at, stop_at = start.wait()
+        time.sleep(max(0.0, start_at - time.time()))
+        while time.time() < stop_at:
+            t0 = time.perf_counter()
+            try:
+                episode.step(step["observation"], others)
+            except Exception:  # counted, and the episode is over for this client
+                errors.append(1)
+                return
+            out.append(time.perf_counter() - t0)
+
+
+def _client_process(kind: str, target: str, payload: Any, threads: int, first_seed: int,
+                    ready: Any, go: Any, start_at: Any, results: Any) -> None:
+    samples: list[float] = []
+    errors: list[int] = []
+    start = _Start(threads, ready, go, start_at)
+    workers = []
+    for i in range(threads):
+        if kind == "rest":
+            args: tuple[Any, ...] = (target, payload, start, samples, errors)
+            workers.append(threading.Thread(target=_rest_thread, args=args))
+        else:
+            args = (target, payload, first_seed + i, start, samples, errors)
+            workers.append(threading.Thread(target=_stream_thread, args=args))
+    for w in workers:
+        w.start()
+    start.warm.wait(timeout=90)
+    ready.put(1)
+    for w in workers:
+        w.join()
+    results.put((samples, len(errors)))
+
+
+def _measure(kind: str, target: str, payload: Any, clients: int) -> dict[str, Any]:
+    ctx = mp.get_context("spawn")
+    results, ready, go, start_at = ctx.Queue(), ctx.Queue(), ctx.Event(), ctx.Value("d", 0.0)
+    processes = 1 if clients == 1 else 2
+    procs = []
+    for p in range(processes):
+        threads = clients // processes + (1 if p < clients % processes else 0)
+        procs.append(ctx.Process(target=_client_process, args=(
+            kind, target, payload, threads, 1000 * p, ready, go, start_at, results)))
+    for proc in procs:
+        proc.start()
+    for _ in procs:  # every client connected and warm
+        ready.get(timeout=90)
+    start_at.value = time.time() + 0.2
+    go.set()
+    samples: list[float] = []
+    errors = 0
+    for _ in procs:
+        part, errs = results.get(timeout=SECONDS + 120)
+        samples += part
+        errors += errs
+    for proc in procs:
+        proc.join(timeout=30)
+    if not samples:
+        raise RuntimeError(f"{kind} at {clients} clients: no call completed ({errors} errors)")
+    return {"clients": clients, "requests_per_s": round(len(samples) / SECONDS, 1), "errors": errors,
+            **{k: round(v, 3) if isinstance(v, float) else v for k, v in percentiles(samples).items()}}
+
+
+# -- servers and the balancer -------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _replica(tmp: Path, index: int) -> Iterator[tuple[int, int]]:
+    rest, grpc_port = _free_port(), _free_port()
+    env = {**os.environ, "COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
+           "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "PYTHONPATH": str(REPO),
+           "COEXIST_TORCH_THREADS": "1"}
+    with (tmp / f"replica-{index}.log").open("wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--rest-port", str(rest),
+                                 "--grpc-port", str(grpc_port), "--log-level", "warning"],
+                                env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        _wait_http(f"http://127.0.0.1:{rest}/readyz", proc)
+        yield rest, grpc_port
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+HAPROXY_CFG = """global
+    maxconn 4096
+defaults
+    mode http
+    timeout connect 2s
+    timeout client 60s
+    timeout server 60s
+    timeout tunnel 1h
+frontend rest
+    bind 127.0.0.1:{rest}
+    default_backend rest_replicas
+backend rest_replicas
+    balance roundrobin
+{rest_servers}
+frontend grpc
+    bind 127.0.0.1:{grpc} proto h2
+    default_backend grpc_replicas
+backend grpc_replicas
+    balance roundrobin
+{grpc_servers}
+"""
+
+
+async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    try:
+        while data := await reader.read(65536):
+            writer.write(data)
+            await writer.drain()
+    except (ConnectionError, asyncio.CancelledError):
+        pass
+    finally:
+        with contextlib.suppress(Exception):
+            writer.close()
+
+
+def _tcp_proxy(listen: list[tuple[int, list[int]]]) -> None:
+    """Round-robin TCP proxy: each (port, backend ports) pair, per connection."""
+
+    async def main() -> None:
+        servers = []
+        for port, backends in listen:
+            turn = itertools.cycle(backends)
+
+            async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                             turn: Iterator[int] = turn) -> None:
+                try:
+                    up_reader, up_writer = await asyncio.open_connection("127.0.0.1", next(turn))
+                except OSError:
+                    writer.close()
+                    return
+                await asyncio.gather(_pipe(reader, up_writer), _pipe(up_reader, writer))
+
+            servers.append(await asyncio.start_server(handle, "127.0.0.1", port))
+        await asyncio.gather(*(s.serve_forever() for s in servers))
+
+    asyncio.run(main())
+
+
+@contextlib.contextmanager
+def _balancer(tmp: Path, replicas: list[tuple[int, int]]) -> Iterator[tuple[int, int, str]]:
+    rest, grpc_port = _free_port(), _free_port()
+    haproxy = shutil.which("haproxy")
+    if haproxy:
+        cfg = tmp / "haproxy.cfg"
+        cfg.write_text(HAPROXY_CFG.format(
+            rest=rest, grpc=grpc_port,
+            rest_servers="\n".join(f"    server r{i} 127.0.0.1:{r}" for i, (r, _) in enumerate(replicas)),
+            grpc_servers="\n".join(f"    server g{i} 127.0.0.1:{g} proto h2"
+                                   for i, (_, g) in enumerate(replicas))))
+        version = subprocess.run([haproxy, "-v"], capture_output=True, text=True).stdout.split("\n")[0]
+        proc = subprocess.Popen([haproxy, "-f", str(cfg), "-db"], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        try:
+            _wait_http(f"http://127.0.0.1:{rest}/healthz", None)
+            yield rest, grpc_port, version.strip()
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+        return
+    ctx = mp.get_context("spawn")
+    proxy = ctx.Process(target=_tcp_proxy, args=([(rest, [r for r, _ in replicas]),
+                                                   (grpc_port, [g for _, g in replicas])],), daemon=True)
+    proxy.start()
+    try:
+        _wait_http(f"http://127.0.0.1:{rest}/healthz", None)
+        yield rest, grpc_port, "asyncio TCP proxy (benchmarks/bench_load.py), round-robin per connection"
+    finally:
+        proxy.terminate()
+        proxy.join(timeout=10)
+
+
+def _run_levels(rest: int, grpc_port: int, body: bytes, step: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {"rest_act": {}, "grpc_actstream": {}}
+    for clients in LEVELS:
+        out["rest_act"][str(clients)] = _measure("rest", f"http://127.0.0.1:{rest}/v1/act", body, clients)
+        out["grpc_actstream"][str(clients)] = _measure("grpc", f"127.0.0.1:{grpc_port}", step, clients)
+        print(f"   {clients:>2} clients: REST {out['rest_act'][str(clients)]['requests_per_s']:>7.1f}/s "
+              f"p50 {out['rest_act'][str(clients)]['p50_ms']:.2f} ms | ActStream "
+              f"{out['grpc_actstream'][str(clients)]['requests_per_s']:>7.1f}/s "
+              f"p50 {out['grpc_actstream'][str(clients)]['p50_ms']:.2f} ms", flush=True)
+    return out
+
+
+def main() -> None:
+    from benchmarks.fixtures import build_store
+
+    body, step = _case_payloads()
+    figures: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        build_store(tmp, ENV_NAME).close()
+        with _replica(tmp, 0) as first:
+            print("   one replica", flush=True)
+            figures["one_replica"] = _run_levels(*first, body, step)
+            with _replica(tmp, 1) as second, _balancer(tmp, [first, second]) as (rest, grpc_port, lb):
+                print(f"   two replicas behind {lb}", flush=True)
+                figures["two_replicas_behind_lb"] = _run_levels(rest, grpc_port, body, step)
+                figures["load_balancer"] = lb
+    write_result("load", figures, case=f"{ENV_NAME}: 1 focal agent, 1 other with a known goal "
+                 "(512 floats); sampled actions", seconds_per_figure=SECONDS,
+                 clients="threads in 2 processes (1 for a single client), one connection each",
+                 note="replicas, balancer and clients share the machine's 2 cores")
+
+
+if __name__ == "__main__":
+    main()
