@@ -50,6 +50,8 @@ svg text.legend { font-size: 11px; }
 .bar { display: inline-block; height: 10px; background: var(--accent); vertical-align: middle; }
 .bar.goal { background: #2ca02c; }
 .tag { display: inline-block; padding: 0 6px; border-radius: 8px; background: #eef1f5; margin-right: 4px; }
+.tag.served-task { border: 1px solid #2ca02c; }
+.tag.served-interaction { background: #e3f2e1; }
 .tag.alias { background: #fff4d6; border: 1px solid #f0d48a; }
 .tag.deprecated { background: #fdecea; color: var(--bad); }
 """

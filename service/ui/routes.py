@@ -176,17 +176,26 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
             counts: dict[str, int] = {}
             for pid in store.list_policies():
                 counts[pid.env] = counts.get(pid.env, 0) + 1
+            served: dict[tuple[str, str], set[str]] = {}
+            for a in store.list_aliases():
+                if a.name == engine.settings.default_alias and not a.version_deprecated:
+                    served.setdefault((a.policy.env, a.policy.goal), set()).add(a.policy.kind.value)
             rows = []
             for env in store.list_environments():
                 shapes = "<br>".join(f"{e(k)}: <code>{e('×'.join(map(str, v)))}</code>"
                                      for k, v in env.observation_shapes.items())
-                goals = " ".join(f'<span class="tag">{e(g)}</span>' for g in env.goals)
+                goals = " ".join(_goal_tag(g, served.get((env.name, g), set())) for g in env.goals)
                 rows.append([link(url("policies", env=env.name), env.name), goals, shapes,
                              e(env.action_count),
                              link(url("policies", env=env.name), counts.get(env.name, 0)),
                              when(env.created_at)])
-            return table(["environment", "goals", "observation shapes", "actions", "policies", "declared"],
-                         rows, empty="no environment is declared yet (coexist store envs register --all)")
+            legend = (f'<p class="muted">Goals: <span class="tag served-task">task</span> a '
+                      f"{e(engine.settings.default_alias)} task policy, "
+                      '<span class="tag served-interaction">interaction</span> an interaction policy, '
+                      '<span class="tag served-task served-interaction">both</span>.</p>')
+            return legend + table(["environment", "goals", "observation shapes", "actions", "policies",
+                                   "declared"], rows,
+                                  empty="no environment is declared yet (coexist store envs register --all)")
         return render(request, "Environments and goals", "/ui", build)
 
     def all_versions(env: str | None = None) -> list[PolicyVersion]:
@@ -501,6 +510,13 @@ def _version_number(text: str, *, allow_zero: bool = False, field: str = "versio
 def _safe_next(target: str) -> str:
     """Only console paths: no redirect to another site after signing in."""
     return target if target.startswith("/ui") and "//" not in target and "\\" not in target else "/ui"
+
+
+def _goal_tag(goal: str, kinds: set[str]) -> str:
+    """A goal, marked by which of its policies the default alias serves."""
+    marks = " ".join(f"served-{k}" for k in sorted(kinds & {"task", "interaction"}))
+    title = ", ".join(sorted(kinds)) or "no policy served"
+    return f'<span class="tag {marks}" title="{e(title)}">{e(goal)}</span>'
 
 
 def _login_form(next_path: str) -> str:

@@ -152,6 +152,7 @@ def test_pages_need_a_token_and_list_the_fresh_policy_with_its_curves(
     browser.get(f"{base}/ui/version/particle/goal_inference@1")
     titles = [c.get_attribute("data-chart") for c in browser.find_elements(By.CSS_SELECTOR, "#curves figure")]
     assert "goal-inference accuracy over episode time" in titles
+    shot(browser, "gi-model")
 
     browser.get(f"{base}/ui/reports")
     columns = browser.find_elements(By.CSS_SELECTOR, ".side-by-side .report")

@@ -60,6 +60,10 @@ def test_pages_need_read_and_sign_in_keeps_the_token_in_an_httponly_cookie(
     assert "httponly" in cookie and "samesite=strict" in cookie and "path=/ui" in cookie
     page = client.get("/ui/policies")
     assert page.status_code == 200 and "cooking/task/cucumber_onion" in page.text
+    home = client.get("/ui").text  # goals marked by what production serves for them
+    assert '<span class="tag served-task" title="task">cucumber_onion</span>' in home
+    assert '<span class="tag served-interaction" title="interaction">bread_carrot</span>' in home
+    assert '<span class="tag " title="no policy served">tomato_lettuce</span>' in home
     weights = client.get("/ui/artifact/cooking/task/cucumber_onion@1")
     assert weights.status_code == 200
     assert hashlib.sha256(weights.content).hexdigest() == weights.headers["x-coexist-sha256"]
