@@ -59,14 +59,13 @@ def _html(body: str, status: int = 200) -> HTMLResponse:
     return HTMLResponse(body, status_code=status, headers={"cache-control": "no-store"})
 
 
-def _store_errors(field: str | None = None) -> contextlib.AbstractContextManager[None]:
-    @contextlib.contextmanager
-    def wrap() -> Iterator[None]:
-        try:
-            yield
-        except StoreError as exc:
-            raise from_store_error(exc, field) from None
-    return wrap()
+@contextlib.contextmanager
+def _store_errors(field: str | None = None) -> Iterator[None]:
+    """Store errors as the service's, naming ``field`` (so pages show them as 4xx, like the API)."""
+    try:
+        yield
+    except StoreError as exc:
+        raise from_store_error(exc, field) from None
 
 
 def _csrf(secret: str) -> str:
