@@ -234,7 +234,11 @@ class _World:
         for agent, r in rewards.items():
             self.rewards[agent] += float(r)
         for agent, info in infos.items():
-            self.completed[agent] = bool(info.get("completed", self.completed[agent]))
+            # The paper counts an episode completed "once its recipe has been finished or the
+            # target location has been reached" (§4.1): particle's `reached` (ever in its area),
+            # elsewhere the environment's `completed`.
+            done = info.get("reached", info.get("completed", False))
+            self.completed[agent] = self.completed[agent] or bool(done)
         self.t += 1
 
     def result(self, method: str, seed: int) -> EpisodeResult:
