@@ -25,6 +25,7 @@ from policy_store.artifacts import encode_safetensors
 from policy_store.networks import init_tensors, paper_spec, parse_spec
 
 ROOT = Path(os.environ.get("COEXIST_DEMO_DIR", "runs/demo")).resolve()
+ZOO = Path(__file__).resolve().parents[1] / "zoo"
 STEPS = 30
 
 
@@ -73,11 +74,15 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
 
     right_goals = ["bread_tomato", "bread_carrot", "bread_banana", "bread_pepper"]
     print("\n# the service: a task policy for the robot (left room), interaction policies for the four "
-          "right-room recipes and a goal-inference model — random weights, registered in one go")
+          "right-room recipes and a goal-inference model — from the zoo where trained, else random")
     store = PolicyStore.open()
-    for kind, goal, seed in ([("task", "cucumber_onion", 11), ("goal_inference", "", 12)]
-                             + [("interaction", g, 20 + i) for i, g in enumerate(right_goals)]):
-        args = _write_policy(kind, cooking, seed)
+    needed = [("task", "cucumber_onion"), ("goal_inference", "")] + [("interaction", g) for g in right_goals]
+    served = {(a.policy.kind.value, a.policy.goal) for a in store.list_aliases()
+              if a.policy.env == "cooking" and a.name == "production"}
+    for seed, (kind, goal) in enumerate(needed):
+        if (kind, goal) in served:  # trained, from the zoo
+            continue
+        args = _write_policy(kind, cooking, 11 + seed)
         spec = json.loads(Path(args[3]).read_text())
         store.register("cooking", kind, goal, Path(args[1]).read_bytes(), spec, actor="demo-operator",
                        aliases=["production"])
@@ -124,10 +129,12 @@ def main() -> None:
     os.environ["COEXIST_ARTIFACT_ROOT"] = str(ROOT / "artifacts")
     os.environ.setdefault("COEXIST_USER", "demo-operator")
     print(f"coexist demo — an embedded store in {ROOT}")
-    print("(no trained zoo ships yet: the policies below carry random weights; `coexist train` "
-          "makes real ones)")
+    print("(the zoo in zoo/ holds the trained policies; the store tour below registers extra ones "
+          "with random weights, and so does the episode for whatever the zoo lacks)")
 
     _run("store", "upgrade")
+    if ZOO.joinpath("manifest.json").exists():  # the trained policies that ship with coexist
+        _run("store", "import", str(ZOO))
     _run("store", "envs", "register", "--all")
     _run("store", "envs")
 

@@ -3,6 +3,7 @@ the byte it tampers with on purpose."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -23,7 +24,7 @@ def test_demo_runs_and_leaves_an_inspectable_store(
     demo.main()
     out = capsys.readouterr().out
     assert "registered cooking/task/tomato_lettuce@2" in out
-    assert "checked 3 versions: 1 problem(s)" in out
+    assert re.search(r"checked \d+ versions: 1 problem\(s\)", out)  # the zoo's, plus three
     lines = out.splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("step  action"))
     steps = [line.split() for line in lines[header + 1 : header + 31]]
