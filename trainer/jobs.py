@@ -114,7 +114,7 @@ def _train_gi_job(job: JobSpec, policies: dict[str, FastNetwork], spec: dict[str
     options = dict(job.env_options) | {"n_agents": int(job.env_options.get("n_agents", 2))}
     env = envs.make(job.env, **options)
     data = record_episodes(env, policies, job.episodes, job.seed, stride=stride,
-                           reset_options=goal_sampler({})(env))
+                           reset_options=goal_sampler({}, among=set(policies))(env))
     report(job.id, {"episodes": float(job.episodes)})
     result = train_goal_inference(data, spec, config, job.seed)
     meta = {

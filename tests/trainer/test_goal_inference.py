@@ -70,3 +70,20 @@ def test_recorded_particle_episodes_are_goal_labelled() -> None:
     first = data.goals[data.episodes == 0]
     expected = [env.goals.index(infos[a]["goal"]) for a in ("agent_0", "agent_1") for _ in range(6)]
     assert list(first) == expected
+
+
+def test_gi_recordings_draw_only_goals_that_have_a_task_policy() -> None:
+    import numpy as np
+    import pytest
+
+    from trainer import envs
+    from trainer.views import goal_sampler
+
+    env = envs.make("cooking", n_agents=2)
+    draw = goal_sampler({}, among={"tomato_lettuce", "cucumber_onion", "bread_carrot"})(env)
+    rng = np.random.default_rng(0)
+    drawn = [draw(rng)["goals"] for _ in range(200)]
+    assert {g[0] for g in drawn} == {"tomato_lettuce", "cucumber_onion"}  # the left room's two
+    assert {g[1] for g in drawn} == {"bread_carrot"}  # the right room's only one
+    with pytest.raises(ValueError, match="agent_1 can pursue none"):
+        goal_sampler({}, among={"tomato_lettuce"})(env)
