@@ -167,8 +167,9 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(workdir, ignore_errors=True)
     if args.json:
         args.json.write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"schemathesis: {summary['requests']} requests over {len(summary['operations'])}/"
-          f"{summary['routes']} routes, statuses {summary['statuses']}")
+    called = len(set(summary["operations"]) - {"Stateful tests"})
+    print(f"schemathesis: {summary['requests']} requests over {called}/{summary['routes']} routes, "
+          f"statuses {summary['statuses']}")
     print("not gating (documentation findings):", summary["findings"] or "none")
     if args.keep:
         print(f"reports and the server log: {workdir}")

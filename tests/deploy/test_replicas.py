@@ -306,7 +306,9 @@ def test_an_alias_moved_through_one_replica_is_served_by_all_within_two_seconds(
     assert _served_by_all(dep, f"{TASK}@1", within_s=5) < 5
     r = dep.move(dep.replicas[1].base, TASK, 2, expect=1)
     assert r.status_code == 200, r.text
-    assert _served_by_all(dep, f"{TASK}@2") < SERVED_WITHIN_S
+    followed = _served_by_all(dep, f"{TASK}@2")
+    assert followed < SERVED_WITHIN_S
+    print(f"\na move through one replica served by all {REPLICAS} in {followed:.2f} s")
     # A lost compare-and-set through another replica is a 409 and changes nothing.
     r = dep.move(dep.replicas[2].base, TASK, 1, expect=1)
     assert r.status_code == 409 and r.headers["content-type"] == "application/problem+json"
