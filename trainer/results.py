@@ -44,6 +44,8 @@ class Finding:
     scenario: str
     holds: bool | None
     figures: str
+    verdict: str = ""
+    """yes / no — within noise / no — the opposite / not measured."""
 
 
 def _available(store: PolicyStore, env: str, combo: tuple[str, ...]) -> list[str]:
@@ -68,38 +70,53 @@ def _stat(summary: dict[str, Any], method: str, metric: str) -> tuple[float, flo
     return (math.nan, math.nan) if s is None else (s["mean"], s["ci95"])
 
 
-def _findings(env: str, agents: int, summary: dict[str, Any]) -> list[Finding]:
+def _findings(env: str, agents: int, summary: dict[str, Any], goal_count: int) -> list[Finding]:
     name = f"{env}, {agents} agents"
     out = []
 
-    def cmp(claim: str, a: str, b: str, metric: str, better: bool = True) -> None:
+    def cmp(claim: str, a: str, b: str, metric: str) -> None:
+        """``a`` beats ``b``: by more than the two intervals combined (about 95% confidence)."""
         (ma, ca), (mb, cb) = _stat(summary, a, metric), _stat(summary, b, metric)
         if math.isnan(ma) or math.isnan(mb):
-            out.append(Finding(claim, name, None, "not measured (policies missing)"))
+            out.append(Finding(claim, name, None, "policies missing", "not measured"))
             return
-        holds = ma > mb if better else abs(ma - mb) <= 0.05
-        out.append(Finding(claim, name, holds, f"{a} {ma:.2f} ± {ca:.2f} vs {b} {mb:.2f} ± {cb:.2f}"))
+        margin = math.hypot(0.0 if math.isnan(ca) else ca, 0.0 if math.isnan(cb) else cb)
+        diff = ma - mb
+        verdict = "yes" if diff > margin else "no — within noise" if diff >= -margin else "no — the opposite"
+        out.append(Finding(claim, name, diff > margin,
+                           f"{a} {ma:.2f} ± {ca:.2f} vs {b} {mb:.2f} ± {cb:.2f}", verdict))
+
+    def close(claim: str, a: str, b: str, metric: str, tolerance: float | None) -> None:
+        """``a`` and ``b`` agree: within ``tolerance`` (None: within their intervals)."""
+        (ma, ca), (mb, cb) = _stat(summary, a, metric), _stat(summary, b, metric)
+        if math.isnan(ma) or math.isnan(mb):
+            out.append(Finding(claim, name, None, "policies missing", "not measured"))
+            return
+        bound = tolerance if tolerance is not None else math.hypot(
+            0.0 if math.isnan(ca) else ca, 0.0 if math.isnan(cb) else cb)
+        holds = abs(ma - mb) <= bound
+        out.append(Finding(claim, name, holds, f"{a} {ma:.2f} ± {ca:.2f} vs {b} {mb:.2f} ± {cb:.2f}",
+                           "yes" if holds else "no"))
 
     if env in ("cooking", "particle"):
         cmp("entropy blending raises the others' completion over task only", "entropy", "task",
             "others_completed")
         cmp("entropy blending raises the team reward over task only", "entropy", "task", "team_reward")
-        cmp("the focal agent's completion stays within 5 points of task only", "entropy", "task",
-            "focal_completed", better=False)
+        close("the focal agent's completion stays within 5 points of task only", "entropy", "task",
+              "focal_completed", 0.05)
         cmp("entropy weighting beats equal weighting (team reward)", "entropy", "equal", "team_reward")
     if env == "foraging":
-        (me, ce), (mq, cq) = _stat(summary, "entropy", "team_reward"), _stat(summary, "equal", "team_reward")
-        tie = None if math.isnan(me) or math.isnan(mq) else abs(me - mq) <= max(ce, cq, 1e-9)
-        out.append(Finding("entropy and equal weighting tie in foraging", name, tie,
-                           f"entropy {me:.2f} ± {ce:.2f} vs equal {mq:.2f} ± {cq:.2f}"))
+        close("entropy and equal weighting tie (team reward)", "entropy", "equal", "team_reward", None)
     if env == "cooking":
         cmp("blending beats the joint learner (team reward)", "entropy", "joint", "team_reward")
     curve = summary.get("entropy", {}).get("gi_accuracy_by_time")
-    if curve:
+    if curve and goal_count > 1:  # with one goal there is nothing to infer
         points = [c for c in curve if c is not None]
         rises = len(points) >= 2 and points[-1] > points[0]
         out.append(Finding("goal-inference accuracy rises over the episode", name, rises,
-                           f"first bin {points[0]:.2f} → last bin {points[-1]:.2f}" if points else "–"))
+                           f"first bin {points[0]:.2f} → last bin {points[-1]:.2f} "
+                           f"(chance {1 / goal_count:.2f})" if points else "–",
+                           "yes" if rises else "no"))
     return out
 
 
@@ -133,7 +150,7 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
             results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
             target = figures_dir / f"{env}-{agents}"
             summary = write_report(target, scenario, results)
-            findings += _findings(env, agents, summary)
+            findings += _findings(env, agents, summary, len(store.get_environment(env).goals))
             rel = target.relative_to(out.parent)
             table = (target / "report.md").read_text().split("\n", 3)[3]
             sections.append(f"### {env}, {agents} agents\n\nTraining seeds: "
@@ -145,11 +162,16 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
     lines = ["# Results: the paper's findings on our environments", "",
              "Regenerate with `coexist results --zoo zoo --out docs/results.md` "
              f"(episodes per combination per seed: {episodes}; evaluation seeds: {seed_list}).",
-             "Figures are means over evaluation seeds ± the half-width of a 95% interval.", "",
+             "Figures are means over evaluation seeds ± the half-width of a 95% interval; a claim that one",
+             "method beats another holds when the difference exceeds the two intervals combined.", "",
              "## Findings", "", "| claim | scenario | reproduced | measured |", "|---|---|---|---|"]
     for f in findings:
-        verdict = {True: "yes", False: "**no**", None: "not measured"}[f.holds]
+        verdict = f.verdict if f.holds else f"**{f.verdict}**"
         lines.append(f"| {f.claim} | {f.scenario} | {verdict} | {f.figures} |")
+    notes = out.with_name(out.stem + "-notes.md")  # hand-written reading of the figures, kept
+    if notes.exists():
+        lines += ["", "## Reading the figures", "", f"(From `{notes.name}`, written by hand.)", "",
+                  notes.read_text().strip()]
     lines += ["", "## Scenarios", "", *sections]
     out.write_text("\n".join(lines) + "\n")
     return findings
