@@ -93,6 +93,9 @@ def browser() -> Iterator[webdriver.Chrome]:
         shutil.rmtree(profile, ignore_errors=True)
         pytest.skip(f"Chromium did not start: {exc.msg or exc}")
     driver.set_page_load_timeout(30)
+    # A click that submits a form returns before the next page is there: look for elements for up
+    # to 10 s rather than once (the tests were flaky on a loaded machine without it).
+    driver.implicitly_wait(10)
     try:
         yield driver
     finally:
@@ -213,7 +216,9 @@ def test_moves_an_alias_with_a_write_token_and_refuses_without(
     sign_in(browser, base, tokens["reader"])
     browser.get(f"{base}/ui/policy/{policy}")
     assert "lacks the write scope" in browser.find_element(By.ID, "read-only").text
+    browser.implicitly_wait(0)  # an absence is checked at once
     assert not browser.find_elements(By.ID, "move-alias")
+    browser.implicitly_wait(10)
     browser.get(f"{base}/ui/move/{policy}?alias=production&version=2")
     assert "403" in browser.find_element(By.CSS_SELECTOR, ".error").text
     refused = httpx.post(f"{base}/ui/move/{policy}", cookies={"coexist_console": tokens["reader"]},
