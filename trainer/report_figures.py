@@ -49,7 +49,7 @@ def draw(evals: dict[str, dict[str, Any]], scaling: dict[str, Any] | None, out_d
     for env, evaluation in evals.items():
         gi = evaluation.get("goal_inference") or {}
         acc = gi.get("accuracy_by_time")
-        if not acc:
+        if not acc or (gi.get("chance") or 1.0) >= 1.0:  # one goal (foraging): nothing to infer
             continue
         xs = [(i + 0.5) / len(acc) for i in range(len(acc))]
         line = ax.plot(xs, [a if a is not None else float("nan") for a in acc], marker="o", label=env)[0]
