@@ -112,11 +112,22 @@ def shot(driver: webdriver.Chrome, name: str) -> None:
     (Path(SHOTS) / f"{name}.png").write_bytes(base64.b64decode(png["data"]))
 
 
+def submit(driver: webdriver.Chrome, by: str, selector: str) -> None:
+    """Click what loads another page (a form button, a link) and wait until it has replaced this one.
+
+    The next page may hold the same selectors as this one (an error box, say): looking for them
+    before the old page is gone would find, and then lose, the old ones.
+    """
+    page = driver.find_element(By.TAG_NAME, "html")
+    driver.find_element(by, selector).click()
+    WebDriverWait(driver, 20).until(ec.staleness_of(page))
+
+
 def sign_in(driver: webdriver.Chrome, base: str, secret: str) -> None:
     driver.delete_all_cookies()
     driver.get(f"{base}/ui/login")
     driver.find_element(By.ID, "token").send_keys(secret)
-    driver.find_element(By.ID, "sign-in").click()
+    submit(driver, By.ID, "sign-in")
     WebDriverWait(driver, 10).until(ec.presence_of_element_located((By.CSS_SELECTOR, ".who")))
 
 
@@ -128,7 +139,7 @@ def test_pages_need_a_token_and_list_the_fresh_policy_with_its_curves(
     assert "a valid bearer token is required" in browser.find_element(By.CSS_SELECTOR, ".error").text
     shot(browser, "login")
     browser.find_element(By.ID, "token").send_keys("cx_not-a-token")
-    browser.find_element(By.ID, "sign-in").click()
+    submit(browser, By.ID, "sign-in")
     assert "401" in browser.find_element(By.CSS_SELECTOR, ".error").text
 
     sign_in(browser, base, tokens["reader"])
@@ -139,11 +150,11 @@ def test_pages_need_a_token_and_list_the_fresh_policy_with_its_curves(
     assert "particle/task/a0" in listed and "particle/interaction/a0" in listed
     shot(browser, "policies")
 
-    browser.find_element(By.LINK_TEXT, "particle/interaction/a0").click()
+    submit(browser, By.LINK_TEXT, "particle/interaction/a0")
     lineage = browser.find_element(By.CSS_SELECTOR, "table.versions").text
     assert "particle/task/a0@1" in lineage  # trained against the task policy, as a link
     shot(browser, "lineage")
-    browser.find_element(By.LINK_TEXT, "particle/task/a0@1").click()
+    submit(browser, By.LINK_TEXT, "particle/task/a0@1")
     charts = browser.find_elements(By.CSS_SELECTOR, "#curves figure.chart")
     titles = [c.get_attribute("data-chart") for c in charts]
     assert {"episode return", "entropy coefficient", "losses"} <= set(titles)
@@ -229,11 +240,11 @@ def test_moves_an_alias_with_a_write_token_and_refuses_without(
     browser.get(f"{base}/ui/policy/{policy}")
     Select(browser.find_element(By.ID, "move-alias-name")).select_by_visible_text("production")
     Select(browser.find_element(By.ID, "move-alias-version")).select_by_value("2")
-    browser.find_element(By.CSS_SELECTOR, "#move-alias button").click()
+    submit(browser, By.CSS_SELECTOR, "#move-alias button")
     confirm = browser.find_element(By.ID, "confirm-move").text
     assert "from @1" in confirm and "to @2" in confirm
     shot(browser, "move-alias")
-    browser.find_element(By.ID, "confirm").click()
+    submit(browser, By.ID, "confirm")
     assert "moved production to @2" in browser.find_element(By.ID, "moved").text
     rows = [r.text for r in browser.find_elements(By.CSS_SELECTOR, "table.aliases tbody tr")]
     assert any(r.startswith("production @2") and "token:writer" in r for r in rows), rows
@@ -248,7 +259,7 @@ def test_moves_an_alias_with_a_write_token_and_refuses_without(
                                 headers={"authorization": f"Bearer {tokens['writer']}"},
                                 json={"version": 1, "expected_version": 2})
     assert moved_meanwhile.status_code == 200
-    browser.find_element(By.ID, "confirm").click()
+    submit(browser, By.ID, "confirm")
     error = browser.find_element(By.CSS_SELECTOR, ".error").text
     assert "409" in error and "expected version 2" in error
     assert httpx.get(f"{base}/v1/versions/{policy}:production", headers=auth).json()["number"] == 1
