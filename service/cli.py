@@ -36,6 +36,9 @@ def serve(
     grpc_port: Annotated[int, typer.Option(help="gRPC port; 0 disables gRPC.")] = 50051,
     host: Annotated[str, typer.Option(help="Address to bind both APIs to.")] = "127.0.0.1",
     grace: Annotated[float, typer.Option(help="Seconds to drain requests in flight on SIGTERM.")] = 10.0,
+    drain_delay: Annotated[float, typer.Option(
+        envvar="COEXIST_DRAIN_DELAY_S",
+        help="Seconds /readyz says 503 after SIGTERM before the listeners close.")] = 0.0,
     database_url: Annotated[str | None, typer.Option(envvar="COEXIST_DATABASE_URL")] = None,
     artifact_root: Annotated[str | None, typer.Option(envvar="COEXIST_ARTIFACT_ROOT")] = None,
     log_level: Annotated[str, typer.Option(help="debug | info | warning")] = "info",
@@ -64,7 +67,8 @@ def serve(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     options = ServeOptions(rest_host=host, rest_port=rest_port, grpc_host=host,
-                           grpc_port=grpc_port or None, grace_s=grace, log_level=log_level)
+                           grpc_port=grpc_port or None, grace_s=grace, drain_delay_s=drain_delay,
+                           log_level=log_level)
     try:
         asyncio.run(run(store, settings, options))
     except OSError as exc:

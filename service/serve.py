@@ -44,6 +44,9 @@ class ServeOptions:
     grpc_host: str = "127.0.0.1"
     grpc_port: int | None = 50051
     grace_s: float = 10.0
+    drain_delay_s: float = 0.0
+    """After SIGTERM, how long readiness reports 503 while the listeners still accept, so a load
+    balancer takes the replica out before connections are refused (and queued ones reset)."""
     log_level: str = "info"
 
 
@@ -85,6 +88,8 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
     log.info("draining: readiness now 503, waiting up to %.0f s for requests in flight",
              options.grace_s)
     app.state.draining = True
+    if options.drain_delay_s > 0:
+        await asyncio.sleep(options.drain_delay_s)
     rest.should_exit = True
     if grpc_server is not None:
         await grpc_mod.stop(grpc_server, options.grace_s)

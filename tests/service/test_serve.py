@@ -103,3 +103,29 @@ def test_serves_follows_an_alias_and_drains_on_sigterm(
     assert proc.wait(timeout=30) == 0
     with pytest.raises(httpx.TransportError):
         httpx.get(f"{base}/healthz", timeout=1)
+
+
+def test_a_drain_delay_keeps_answering_while_readiness_says_503(tmp_path: Path) -> None:
+    url, root = f"sqlite:///{tmp_path / 'd.sqlite'}", str(tmp_path / "art")
+    store = PolicyStore.open(url, root, check_schema=False)
+    store.upgrade()
+    populate(store)
+    store.close()
+    port = free_port()
+    proc = spawn_serve(port, env={"COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root},
+                       extra=["--drain-delay", "1.5"])
+    base = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(base, proc)
+        proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while httpx.get(f"{base}/readyz").status_code == 200:
+            assert time.monotonic() < deadline, "readiness never turned 503"
+            time.sleep(0.02)
+        # Taken out of the load balancer's pool, but still answering whoever is already on it.
+        with RestClient(base) as client:
+            assert client.act_request(_request()).versions["task"] == "toy/task/red@1"
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
