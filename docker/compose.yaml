@@ -35,6 +35,9 @@ x-replica: &replica
     COEXIST_RELOAD_INTERVAL_S: ${COEXIST_RELOAD_INTERVAL_S:-0.5}
     COEXIST_CACHE_BYTES: ${COEXIST_CACHE_BYTES:-536870912}
     COEXIST_TORCH_THREADS: ${COEXIST_TORCH_THREADS:-1}
+    # /healthz and /readyz say 503 this long before the listeners close on SIGTERM (HAProxy
+    # checks /healthz every second and takes a replica out after two failures)
+    COEXIST_DRAIN_DELAY_S: ${COEXIST_DRAIN_DELAY_S:-3}
   secrets: [database_url]
   volumes:
     - artifacts:/var/lib/coexist/artifacts

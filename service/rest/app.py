@@ -211,10 +211,14 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     app.include_router(registry_router(engine.store, auth, settings.max_upload_bytes))
     app.include_router(__import__("service.ui", fromlist=["console_router"]).console_router(engine, auth))
 
-    @app.get("/healthz", summary="Liveness")
-    async def healthz() -> dict[str, str]:
-        """The process is up."""
-        return {"status": "ok"}
+    @app.get("/healthz", summary="Liveness", responses={503: {"description": "Draining"}})
+    async def healthz() -> Response:
+        """The process is up — 503 once it is draining, so a load balancer stops sending to it
+        (a replica whose store is unreachable stays healthy: it still serves what it has loaded)."""
+        if app.state.draining:
+            return Response(orjson.dumps({"status": "draining"}), status_code=503,
+                            media_type="application/json")
+        return Response(orjson.dumps({"status": "ok"}), media_type="application/json")
 
     @app.get("/readyz", summary="Readiness", responses={503: {"description": "Not ready"}})
     async def readyz() -> Response:

@@ -122,6 +122,7 @@ def test_a_drain_delay_keeps_answering_while_readiness_says_503(tmp_path: Path) 
         while httpx.get(f"{base}/readyz").status_code == 200:
             assert time.monotonic() < deadline, "readiness never turned 503"
             time.sleep(0.02)
+        assert httpx.get(f"{base}/healthz").status_code == 503  # what HAProxy checks
         # Taken out of the load balancer's pool, but still answering whoever is already on it.
         with RestClient(base) as client:
             assert client.act_request(_request()).versions["task"] == "toy/task/red@1"
