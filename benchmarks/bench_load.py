@@ -25,7 +25,6 @@ import itertools
 import multiprocessing as mp
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,17 +35,12 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import percentiles, write_result
+from service.process import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 LEVELS = (1, 16, 64)
 SECONDS = float(os.environ.get("COEXIST_BENCH_LOAD_S", "5"))
 ENV_NAME = "foraging"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait_http(url: str, proc: subprocess.Popen[bytes] | None, timeout_s: float = 90) -> None:
@@ -204,7 +198,7 @@ def _measure(kind: str, target: str, payload: Any, clients: int) -> dict[str, An
 
 @contextlib.contextmanager
 def _replica(tmp: Path, index: int) -> Iterator[tuple[int, int]]:
-    rest, grpc_port = _free_port(), _free_port()
+    rest, grpc_port = free_port(), free_port()
     env = {**os.environ, "COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
            "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "PYTHONPATH": str(REPO),
            "COEXIST_TORCH_THREADS": "1"}
@@ -284,7 +278,7 @@ def _tcp_proxy(listen: list[tuple[int, list[int]]]) -> None:
 
 @contextlib.contextmanager
 def _balancer(tmp: Path, replicas: list[tuple[int, int]]) -> Iterator[tuple[int, int, str]]:
-    rest, grpc_port = _free_port(), _free_port()
+    rest, grpc_port = free_port(), free_port()
     haproxy = shutil.which("haproxy")
     if haproxy:
         cfg = tmp / "haproxy.cfg"

@@ -26,20 +26,13 @@ from benchmarks.common import percentiles, write_result
 from benchmarks.fixtures import COOKING_RIGHT_GOALS, build_store, case_request
 from service.client import request_to_json
 from service.engine import Engine
+from service.process import free_port
 from service.schema import ActRequest, OtherAgent
 
 REPO = Path(__file__).resolve().parents[1]
 SEQUENTIAL = 600
 CONCURRENT_CLIENTS = 16
 LOAD_SECONDS = 5.0
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _start(cmd: list[str], env: dict[str, str], ready_url: str) -> subprocess.Popen[bytes]:
@@ -123,7 +116,7 @@ def _case(env_name: str, others: int, history: bool, goals: tuple[str, ...] | No
         env = {**os.environ, "COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
                "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "PYTHONPATH": str(REPO),
                "COEXIST_MAX_BODY_BYTES": str(64 * 2**20)}
-        coexist_port, minimal_port = _free_port(), _free_port()
+        coexist_port, minimal_port = free_port(), free_port()
         server = _start([sys.executable, "-m", "service.cli", "serve", "--rest-port", str(coexist_port),
                          "--grpc-port", "0", "--log-level", "warning"], env,
                         f"http://127.0.0.1:{coexist_port}/readyz")

@@ -30,16 +30,10 @@ from typing import Any
 
 import httpx
 
+from service.process import free_port
+
 REPO = Path(__file__).resolve().parents[2]
 GATING_CHECKS = ("not_a_server_error", "response_schema_conformance", "response_headers_conformance")
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _prepare_store(root: Path) -> tuple[str, str, str]:
@@ -116,7 +110,7 @@ def summarise(ndjson: Path) -> dict[str, Any]:
 def run(examples: int, seed: int, workdir: Path) -> dict[str, Any]:
     """Serve, fuzz, stop; the summary with ``ok`` and the reasons when it is not."""
     url, artifacts, token = _prepare_store(workdir)
-    port = _free_port()
+    port = free_port()
     proc = _serve(url, artifacts, port, workdir / "server.log")
     reports = workdir / "reports"
     try:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,16 +19,12 @@ from pathlib import Path
 import httpx
 import pytest
 
+from service.process import free_port
+
 REPO = Path(__file__).resolve().parents[2]
 DOCKER = REPO / "docker"
 # What the Dockerfile's build stage copies into /src (and Dockerfile.dockerignore lets through).
 BUILD_CONTEXT = ("pyproject.toml", "README.md", "policy_store", "service", "trainer")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _check(docker_dir: Path) -> subprocess.CompletedProcess[str]:
@@ -128,7 +123,7 @@ def test_build_steps_make_an_environment_that_serves(tmp_path: Path) -> None:
                               capture_output=True, text=True, timeout=120)
     assert migrated.returncode == 0, migrated.stdout + migrated.stderr
 
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen([*entry, "serve", "--rest-port", str(port), "--grpc-port", "0",
                                "--grace", "2", "--log-level", "warning"], env=run_env, cwd=tmp_path,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
