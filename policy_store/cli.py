@@ -5,8 +5,7 @@ from __future__ import annotations
 import getpass
 import json
 import os
-import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -371,11 +370,6 @@ def audit(
     if page.next_token:
         typer.echo(f"next page: --page-token {page.next_token}")
 
-
-def main(argv: list[str] | None = None) -> Callable[[], None] | None:  # pragma: no cover
-    """Run only the store's commands (``python -m policy_store.cli``)."""
-    app(argv if argv is not None else sys.argv[1:])
-    return None
 
 
 token_app = typer.Typer(help="API tokens: create (shown once), list, revoke.", no_args_is_help=True)

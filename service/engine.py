@@ -34,7 +34,7 @@ import torch
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
 from policy_store.store import LoadedPolicy, PolicyStore
-from service.blending import Mode, blend_log
+from service.blending import Mode, blend_log, log_softmax
 from service.config import ServiceSettings
 from service.errors import (
     InvalidRequestError,
@@ -486,10 +486,7 @@ class Engine:
 
 def _log_probs(logits: torch.Tensor) -> np.ndarray:
     """log-softmax of float32 logits, in float64 for the blending math."""
-    z = logits.numpy().astype(np.float64)  # a copy: contiguous even from a transposed view
-    z -= z.max(axis=-1, keepdims=True)
-    z -= np.log(np.exp(z).sum(axis=-1, keepdims=True))
-    return z
+    return log_softmax(logits.numpy().astype(np.float64))
 
 
 def json_key(obj: Any) -> str:
