@@ -34,7 +34,7 @@ import torch
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
 from policy_store.store import LoadedPolicy, PolicyStore
-from service.blending import Mode, blend_log, log_softmax
+from service.blending import Mode, blend_log
 from service.config import ServiceSettings
 from service.errors import (
     InvalidRequestError,
@@ -114,6 +114,37 @@ class _InteractionSet:
     """Indices (in the environment's goal order) of the goals the stack covers, in stack order."""
     refs: dict[str, str]
     skipped: list[str]
+    goals: tuple[str, ...] = ()
+    """The covered goals' names, in stack order."""
+    all_goals: bool = False
+    """Whether the stack covers every goal of the environment in its order (no column picking)."""
+
+
+@dataclass(frozen=True)
+class _EnvInfo:
+    """What a step needs of an environment's declaration, worked out once."""
+
+    name: str
+    goals: tuple[str, ...]
+    index: dict[str, int]
+    action_count: int
+    task_shape: tuple[int, ...]
+    interaction_shape: tuple[int, ...]
+    interaction_size: int
+    gi_steps: int
+    gi_step_shape: tuple[int, ...]
+    gi_step_size: int
+
+    @classmethod
+    def of(cls, env: Environment) -> _EnvInfo:
+        shapes = env.observation_shapes
+        gi = tuple(shapes["goal_inference"])
+        inter = tuple(shapes["interaction"])
+        return cls(name=env.name, goals=tuple(env.goals),
+                   index={g: i for i, g in enumerate(env.goals)}, action_count=env.action_count,
+                   task_shape=tuple(shapes["task"]), interaction_shape=inter,
+                   interaction_size=math.prod(inter), gi_steps=gi[0], gi_step_shape=gi[1:],
+                   gi_step_size=math.prod(gi[1:]))
 
 
 class Engine:
@@ -129,6 +160,8 @@ class Engine:
         self.stats = EngineStats()
         self._cache = ByteLRU(self.settings.cache_bytes, self.stats)
         self._envs: dict[str, Environment] = {}
+        self._infos: dict[str, _EnvInfo] = {}
+        self._aliases_ok: set[str] = set()  # alias names already checked (a request names one)
         self._aliases: dict[tuple[str, str], Any] = {}
         # (env, alias) → the interaction refs it resolves to; cleared whenever an alias moves.
         self._interaction_refs: dict[tuple[str, str], tuple[dict[str, str], list[str]]] = {}
@@ -199,57 +232,76 @@ class Engine:
 
     def _act(self, req: ActRequest) -> ActResponse:
         env = self.environment(req.env)
-        mode = _mode(req.mode)
-        goals = env.goals
-        if req.goal not in goals:
+        info = self._info(env)
+        mode = _MODES.get(req.mode) if isinstance(req.mode, str) else None
+        if mode is None:
+            mode = _mode(req.mode)
+        goals = info.goals
+        if not isinstance(req.goal, str) or req.goal not in info.index:
             raise InvalidRequestError(
                 f"unknown goal {req.goal!r} for {env.name}; known: {', '.join(goals)}", "goal")
-        obs = check_vector(req.observation, env.observation_shapes["task"], "observation")
-        others = list(req.others)
+        obs = check_vector(req.observation, info.task_shape, "observation")
+        others = req.others if isinstance(req.others, list | tuple) else list(req.others)
         if len(others) > self.settings.max_others:
             raise InvalidRequestError(
                 f"at most {self.settings.max_others} other agents per request, got {len(others)}",
                 "others")
         _check_ids(others)
-        alias = _alias(req.alias or self.settings.default_alias)
+        alias = self._alias(req.alias or self.settings.default_alias)
         pins = _pins(req.versions, goals)
 
         task_ref = self._ref(PolicyId(env.name, PolicyKind.TASK, req.goal), alias, pins.get("task"),
                              "versions.task" if "task" in pins else "goal")
-        task_logp = _log_probs(self._single(task_ref, "policy").forward_shared(
-            torch.from_numpy(obs[None]))[0, 0])
+        task = self._single(task_ref, "policy")
         versions: dict[str, Any] = {"task": task_ref}
 
-        goal_probs, gi_ref = self._goal_probs(env, others, alias, pins)
-        if gi_ref is not None:
+        goal_probs, inferred, histories = _beliefs(info, others)
+        gi = None
+        if inferred:
+            gi_ref = self._ref(PolicyId(env.name, PolicyKind.GOAL_INFERENCE, ""), alias,
+                               pins.get("goal_inference"),
+                               "versions.goal_inference" if "goal_inference" in pins else "alias")
+            gi = self._single(gi_ref, "goal")
             versions["goal_inference"] = gi_ref
 
-        inter_logp = np.zeros((len(others), 0, env.action_count))
-        covered = np.zeros(0, dtype=np.int64)
+        iset = None
         skipped: list[str] = []
         if others and mode is not Mode.TASK:
             iset = self._interaction_set(env, alias, pins)
             versions["interaction"] = iset.refs
-            skipped, covered = iset.skipped, iset.goal_index
-            views = np.stack([check_vector(o.observation, env.observation_shapes["interaction"],
-                                      f"others[{i}].observation") for i, o in enumerate(others)])
-            assert iset.stack is not None
-            logits = iset.stack.forward_shared(torch.from_numpy(views))  # (Gc, n, A)
-            inter_logp = _log_probs(logits.transpose(0, 1))
-        else:
-            for i, o in enumerate(others):
-                check_vector(o.observation, env.observation_shapes["interaction"],
-                        f"others[{i}].observation")
+            skipped = iset.skipped
+        views = _views(info, others)
 
-        result = blend_log(task_logp, inter_logp, goal_probs[:, covered], mode)
+        # The step's tensor work, in one inference-mode block; log-softmax (and GI's softmax)
+        # in float64 by torch itself, one call per output, so numpy gets blend-ready arrays.
+        with torch.inference_mode():
+            task_logp = torch.log_softmax(task.forward(torch.from_numpy(obs).unsqueeze(0))[0, 0],
+                                          -1, dtype=torch.float64).numpy()
+            if gi is not None:
+                goal_probs[inferred] = torch.softmax(
+                    gi.forward(torch.from_numpy(histories))[0], -1, dtype=torch.float64).numpy()
+            if iset is not None:
+                assert iset.stack is not None
+                logits = iset.stack.forward(torch.from_numpy(views))  # (Gc, n, A)
+                inter_logp = torch.log_softmax(logits.transpose(0, 1), -1,
+                                               dtype=torch.float64).numpy()
+            else:
+                inter_logp = np.zeros((len(others), 0, info.action_count))
+
+        if iset is None:
+            covered_goals: Sequence[str] = ()
+            result = blend_log(task_logp, inter_logp, goal_probs[:, :0], mode)
+        else:
+            covered_goals = iset.goals
+            blend_goal_probs = goal_probs if iset.all_goals else goal_probs[:, iset.goal_index]
+            result = blend_log(task_logp, inter_logp, blend_goal_probs, mode)
         probs = result.probs
         action = self._choose(probs, req.sample, req.seed)
-        weights = result.interaction_weights
-        covered_goals = [goals[k] for k in covered.tolist()]
         others_out = [
             OtherResult(id=o.id, goal_probs=dict(zip(goals, gp, strict=True)),
                         weights=dict(zip(covered_goals, w, strict=True)))
-            for o, gp, w in zip(others, goal_probs.tolist(), weights.tolist(), strict=True)
+            for o, gp, w in zip(others, goal_probs.tolist(), result.interaction_weights.tolist(),
+                                strict=True)
         ]
         self.stats.by_mode[mode.value] = self.stats.by_mode.get(mode.value, 0) + 1
         response = ActResponse(
@@ -266,8 +318,8 @@ class Engine:
                 **{**response.__dict__,
                    "task_probs": [float(p) for p in np.exp(task_logp)],
                    "interaction_probs": {
-                       o.id: {goals[int(k)]: [float(p) for p in inter_probs[i, j]]
-                              for j, k in enumerate(covered)}
+                       o.id: {g: [float(p) for p in inter_probs[i, j]]
+                              for j, g in enumerate(covered_goals)}
                        for i, o in enumerate(others)}})
         return response
 
@@ -286,43 +338,6 @@ class Engine:
                 return action
         return len(values) - 1
 
-    # -- goals of the others -----------------------------------------------------------------
-
-    def _goal_probs(
-        self, env: Environment, others: list[OtherAgent], alias: str, pins: dict[str, Any]
-    ) -> tuple[np.ndarray, str | None]:
-        goals = env.goals
-        out = np.zeros((len(others), len(goals)))
-        histories: list[tuple[int, np.ndarray]] = []
-        gi_shape = env.observation_shapes["goal_inference"]
-        for i, o in enumerate(others):
-            given = [x is not None for x in (o.history, o.goal, o.goal_probs)]
-            if sum(given) != 1:
-                raise InvalidRequestError(
-                    f"others[{i}]: give exactly one of history, goal or goal_probs "
-                    f"(got {sum(given)})", f"others[{i}]")
-            if o.goal is not None:
-                if o.goal not in goals:
-                    raise InvalidRequestError(
-                        f"others[{i}].goal: unknown goal {o.goal!r} for {env.name}",
-                        f"others[{i}].goal")
-                out[i, goals.index(o.goal)] = 1.0
-            elif o.goal_probs is not None:
-                out[i] = _goal_vector(o.goal_probs, goals, f"others[{i}].goal_probs")
-            else:
-                histories.append((i, _history(o.history, gi_shape, f"others[{i}].history")))
-        gi_ref = None
-        if histories:
-            gi_ref = self._ref(PolicyId(env.name, PolicyKind.GOAL_INFERENCE, ""), alias,
-                               pins.get("goal_inference"),
-                               "versions.goal_inference" if "goal_inference" in pins else "alias")
-            gi = self._single(gi_ref, "goal")
-            batch = torch.from_numpy(np.stack([h for _, h in histories]))
-            probs = np.exp(_log_probs(gi.forward_shared(batch)[0]))
-            for (i, _), p in zip(histories, probs, strict=True):
-                out[i] = p
-        return out, gi_ref
-
     # -- resolution and loading --------------------------------------------------------------
 
     def environment(self, name: str) -> Environment:
@@ -338,6 +353,20 @@ class Engine:
                 raise from_store_error(exc, "env") from None
             self._envs[name] = env
         return env
+
+    def _info(self, env: Environment) -> _EnvInfo:
+        info = self._infos.get(env.name)
+        if info is None:
+            info = self._infos[env.name] = _EnvInfo.of(env)
+        return info
+
+    def _alias(self, value: str) -> str:
+        if value in self._aliases_ok:
+            return value
+        checked = _alias(value)
+        if len(self._aliases_ok) < 1024:
+            self._aliases_ok.add(checked)
+        return checked
 
     def _ref(self, pid: PolicyId, alias: str, pin: int | None, field_name: str) -> str:
         if pin is not None:
@@ -424,7 +453,8 @@ class Engine:
                     "network spec; they cannot be stacked", "alias")
             stack = StackedPolicies(loaded[0].spec, [lp.tensors for lp in loaded], "policy")
             index = np.array([env.goals.index(g) for g in refs], dtype=np.int64)
-            iset = _InteractionSet(stack, index, refs, skipped)
+            iset = _InteractionSet(stack, index, refs, skipped, goals=tuple(refs),
+                                   all_goals=tuple(refs) == tuple(env.goals))
             self._cache.put(key, iset, stack.nbytes)
         return iset
 
@@ -484,11 +514,6 @@ class Engine:
             self.stats.store_reachable = False
 
 
-def _log_probs(logits: torch.Tensor) -> np.ndarray:
-    """log-softmax of float32 logits, in float64 for the blending math."""
-    return log_softmax(logits.numpy().astype(np.float64))
-
-
 def json_key(obj: Any) -> str:
     """A canonical string for a JSON-able object (to compare specs)."""
     import json
@@ -498,6 +523,9 @@ def json_key(obj: Any) -> str:
 
 def _show(value: Any) -> str:
     return "missing" if value is _MISSING else "deprecated" if value is _DEPRECATED else str(value)
+
+
+_MODES = {m.value: m for m in Mode}
 
 
 def _mode(value: str) -> Mode:
@@ -530,6 +558,64 @@ def check_vector(values: Any, shape: Sequence[int], field_name: str) -> np.ndarr
     if not np.isfinite(arr).all():
         raise InvalidRequestError(f"{field_name}: holds NaN or infinity", field_name)
     return np.ascontiguousarray(arr.reshape(-1))
+
+
+def _beliefs(info: _EnvInfo, others: Sequence[OtherAgent]) -> tuple[np.ndarray, list[int], Any]:
+    """Each other agent's goal distribution as far as the request gives it, (n, G) float64;
+    the indices of those whose goal the GI model must infer, and their histories (k, steps·size)
+    float32 (None when there are none)."""
+    goals, index = info.goals, info.index
+    out = np.zeros((len(others), len(goals)))
+    inferred: list[int] = []
+    for i, o in enumerate(others):
+        given = (o.history is not None) + (o.goal is not None) + (o.goal_probs is not None)
+        if given != 1:
+            raise InvalidRequestError(
+                f"others[{i}]: give exactly one of history, goal or goal_probs "
+                f"(got {given})", f"others[{i}]")
+        if o.goal is not None:
+            k = index.get(o.goal) if isinstance(o.goal, str) else None
+            if k is None:
+                raise InvalidRequestError(
+                    f"others[{i}].goal: unknown goal {o.goal!r} for {info.name}",
+                    f"others[{i}].goal")
+            out[i, k] = 1.0
+        elif o.goal_probs is not None:
+            out[i] = _goal_vector(o.goal_probs, goals, f"others[{i}].goal_probs")
+        else:
+            inferred.append(i)
+    if not inferred:
+        return out, inferred, None
+    steps, size = info.gi_steps, info.gi_step_size
+    # Fast path: every history converts as one block; a block that does not is checked agent
+    # by agent and step by step, so that the error names the agent and the step.
+    try:
+        block = np.asarray([others[i].history for i in inferred], dtype=np.float32)
+    except (TypeError, ValueError):
+        block = None
+    if (block is not None and block.size == len(inferred) * steps * size
+            and block.ndim >= 3 and block.shape[1] == steps and np.isfinite(block).all()):
+        return out, inferred, block.reshape(len(inferred), steps * size)
+    gi_shape = (steps, *info.gi_step_shape)
+    rows = [_history(others[i].history, gi_shape, f"others[{i}].history") for i in inferred]
+    return out, inferred, np.stack(rows)
+
+
+def _views(info: _EnvInfo, others: Sequence[OtherAgent]) -> np.ndarray:
+    """The others' interaction views as one (n, size) float32 block, each checked."""
+    size = info.interaction_size
+    if not others:
+        return np.zeros((0, size), dtype=np.float32)
+    try:
+        block = np.asarray([o.observation for o in others], dtype=np.float32)
+    except (TypeError, ValueError):
+        block = None
+    if (block is not None and block.size == len(others) * size
+            and (block.ndim == 2 or block.shape[1:] == info.interaction_shape)
+            and np.isfinite(block).all()):
+        return block.reshape(len(others), size)
+    return np.stack([check_vector(o.observation, info.interaction_shape, f"others[{i}].observation")
+                     for i, o in enumerate(others)])
 
 
 def _history(values: Any, gi_shape: Sequence[int], field_name: str) -> np.ndarray:

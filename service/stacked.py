@@ -65,6 +65,11 @@ class StackedPolicies:
     @torch.inference_mode()
     def forward_shared(self, x: torch.Tensor) -> torch.Tensor:
         """Every policy on the same B observations: x (B, *input) → logits (G, B, out)."""
+        return self.forward(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward_shared` for a caller already under ``torch.inference_mode`` (the engine
+        runs a step's forwards in one such block)."""
         batch = x.shape[0]
         if self.conv_weight is not None:
             h = self.activation(torch.nn.functional.conv2d(
