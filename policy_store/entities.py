@@ -22,6 +22,8 @@ class PolicyKind(StrEnum):
     INTERACTION = "interaction"
     GOAL_INFERENCE = "goal_inference"
     JOINT = "joint"
+    GPL = "gpl"
+    """The GPL baseline (graph-based policy learning, ``trainer/gpl.py``): one network, any team."""
 
     @classmethod
     def parse(cls, value: str) -> PolicyKind:

@@ -17,10 +17,12 @@ from typing import Any
 from policy_store.errors import InvalidInputError
 
 SPEC_FORMAT = "coexist.network/1"
-ARCHITECTURES = ("mlp", "conv_mlp")
+ARCHITECTURES = ("mlp", "conv_mlp", "gpl")
 ACTIVATIONS = ("tanh", "relu")
 # Which sub-networks each policy kind must have, and what its output must be sized by.
-HEAD_OUTPUTS = {"policy": "action_count", "value": "one", "goal": "goal_count"}
+HEAD_OUTPUTS = {"policy": "action_count", "value": "one", "goal": "goal_count", "q": "action_count"}
+# GPL's sizes beyond ``hidden`` and ``output`` (docs/artifact-format.md, "GPL").
+GPL_KEYS = ("type_dim", "utility_hidden", "pair_rank", "model_hidden", "message_dim")
 MAX_TENSOR_ELEMENTS = 50_000_000
 
 
@@ -33,6 +35,16 @@ class SubnetSpec:
     output: int
     conv_channels: int = 0
     conv_kernel: int = 3
+    type_dim: int = 0
+    """GPL: size of the LSTM type vectors."""
+    utility_hidden: tuple[int, ...] = ()
+    """GPL: hidden layers of the individual and pairwise utility MLPs."""
+    pair_rank: int = 0
+    """GPL: rank K of the pairwise utility factorisation (each pair's |A|×|A| is a product of two |A|×K)."""
+    model_hidden: tuple[int, ...] = ()
+    """GPL: hidden layers of the agent model's edge and node MLPs."""
+    message_dim: int = 0
+    """GPL: size of the agent model's edge messages."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +72,10 @@ class NetworkSpec:
             if net.architecture == "conv_mlp":
                 entry["conv_channels"] = net.conv_channels
                 entry["conv_kernel"] = net.conv_kernel
+            if net.architecture == "gpl":
+                entry |= {"type_dim": net.type_dim, "utility_hidden": list(net.utility_hidden),
+                          "pair_rank": net.pair_rank, "model_hidden": list(net.model_hidden),
+                          "message_dim": net.message_dim}
             nets[name] = entry
         return {
             "format": SPEC_FORMAT,
@@ -114,6 +130,10 @@ def parse_spec(raw: Any) -> NetworkSpec:
                 "spec.networks",
             )
         networks[name] = _parse_subnet(net, input_shape, f"spec.networks.{name}")
+        if (name == "q") != (networks[name].architecture == "gpl"):
+            raise InvalidInputError(f"spec: the gpl architecture belongs to network 'q' alone, "
+                                    f"got {name!r} as {networks[name].architecture!r}",
+                                    f"spec.networks.{name}")
     spec = NetworkSpec(input_shape, activation, networks)
     for name, shape_ in expected_tensors(spec).items():
         if math.prod(shape_) > MAX_TENSOR_ELEMENTS:
@@ -124,16 +144,23 @@ def parse_spec(raw: Any) -> NetworkSpec:
 def _parse_subnet(net: Any, input_shape: tuple[int, ...], where: str) -> SubnetSpec:
     if not isinstance(net, dict):
         raise InvalidInputError(f"{where}: must be an object", where)
-    _check_keys(net, {"architecture", "hidden", "output", "conv_channels", "conv_kernel"},
-                {"architecture", "hidden", "output"}, where)
-    arch = net["architecture"]
-    if arch not in ARCHITECTURES:
+    if not isinstance(net.get("architecture"), str) or net["architecture"] not in ARCHITECTURES:
         raise InvalidInputError(f"{where}: architecture must be one of {ARCHITECTURES}", where)
-    hidden = net["hidden"]
-    if not isinstance(hidden, list):
-        raise InvalidInputError(f"{where}: hidden must be a list of layer sizes", where)
-    sizes = tuple(_positive_int(h, f"{where}.hidden") for h in hidden)
+    arch = net["architecture"]
+    gpl_keys = set(GPL_KEYS) if arch == "gpl" else set()
+    _check_keys(net, {"architecture", "hidden", "output", "conv_channels", "conv_kernel", *gpl_keys},
+                {"architecture", "hidden", "output", *gpl_keys}, where)
+    sizes = _sizes(net["hidden"], f"{where}.hidden")
     output = _positive_int(net["output"], f"{where}.output")
+    if arch == "gpl":
+        if "conv_channels" in net or "conv_kernel" in net:
+            raise InvalidInputError(f"{where}: conv_* keys only belong to conv_mlp", where)
+        return SubnetSpec(arch, sizes, output,
+                          type_dim=_positive_int(net["type_dim"], f"{where}.type_dim"),
+                          utility_hidden=_sizes(net["utility_hidden"], f"{where}.utility_hidden"),
+                          pair_rank=_positive_int(net["pair_rank"], f"{where}.pair_rank"),
+                          model_hidden=_sizes(net["model_hidden"], f"{where}.model_hidden"),
+                          message_dim=_positive_int(net["message_dim"], f"{where}.message_dim"))
     if arch == "mlp":
         if "conv_channels" in net or "conv_kernel" in net:
             raise InvalidInputError(f"{where}: conv_* keys only belong to conv_mlp", where)
@@ -150,10 +177,53 @@ def _parse_subnet(net: Any, input_shape: tuple[int, ...], where: str) -> SubnetS
     return SubnetSpec(arch, sizes, output, channels, kernel)
 
 
+def _sizes(value: Any, where: str) -> tuple[int, ...]:
+    if not isinstance(value, list):
+        raise InvalidInputError(f"{where} must be a list of layer sizes", where)
+    return tuple(_positive_int(h, where) for h in value)
+
+
+def _mlp_tensors(prefix: str, width: int, hidden: Sequence[int], output: int) -> dict[str, tuple[int, ...]]:
+    """``prefix.hidden.{i}`` and ``prefix.output`` weights and biases of an MLP."""
+    tensors: dict[str, tuple[int, ...]] = {}
+    for i, size in enumerate(hidden):
+        tensors[f"{prefix}.hidden.{i}.weight"] = (size, width)
+        tensors[f"{prefix}.hidden.{i}.bias"] = (size,)
+        width = size
+    tensors[f"{prefix}.output.weight"] = (output, width)
+    tensors[f"{prefix}.output.bias"] = (output,)
+    return tensors
+
+
+def gpl_tensors(name: str, net: SubnetSpec, input_size: int) -> dict[str, tuple[int, ...]]:
+    """GPL's tensors: two type-inference nets (an encoder MLP into an LSTM cell each), the
+    individual and pairwise utility MLPs and the agent model's edge and node MLPs."""
+    t, a = net.type_dim, net.output
+    tensors: dict[str, tuple[int, ...]] = {}
+    for part in ("type_q", "type_model"):
+        width = input_size
+        for i, size in enumerate(net.hidden):
+            tensors[f"{name}.{part}.encoder.{i}.weight"] = (size, width)
+            tensors[f"{name}.{part}.encoder.{i}.bias"] = (size,)
+            width = size
+        tensors[f"{name}.{part}.lstm.weight_ih"] = (4 * t, width)
+        tensors[f"{name}.{part}.lstm.weight_hh"] = (4 * t, t)
+        tensors[f"{name}.{part}.lstm.bias_ih"] = (4 * t,)
+        tensors[f"{name}.{part}.lstm.bias_hh"] = (4 * t,)
+    tensors |= _mlp_tensors(f"{name}.individual", 2 * t, net.utility_hidden, a)
+    tensors |= _mlp_tensors(f"{name}.pairwise", 3 * t, net.utility_hidden, a * net.pair_rank)
+    tensors |= _mlp_tensors(f"{name}.model_edge", 2 * t, net.model_hidden, net.message_dim)
+    tensors |= _mlp_tensors(f"{name}.model_node", t + net.message_dim, net.model_hidden, a)
+    return tensors
+
+
 def expected_tensors(spec: NetworkSpec) -> dict[str, tuple[int, ...]]:
     """Every tensor name the weights must hold, with its shape (PyTorch layout: out × in)."""
     tensors: dict[str, tuple[int, ...]] = {}
     for name, net in spec.networks.items():
+        if net.architecture == "gpl":
+            tensors |= gpl_tensors(name, net, spec.input_size)
+            continue
         width = spec.input_size
         if net.architecture == "conv_mlp":
             c, h, w = spec.input_shape
@@ -182,6 +252,7 @@ def required_networks(kind: str) -> dict[str, str]:
         "interaction": {"policy": "action_count"},
         "joint": {"policy": "action_count"},
         "goal_inference": {"goal": "goal_count"},
+        "gpl": {"q": "action_count"},
     }[kind]
 
 
@@ -192,6 +263,7 @@ def view_for(kind: str) -> str:
         "joint": "task",
         "interaction": "interaction",
         "goal_inference": "goal_inference",
+        "gpl": "task",  # every agent present, each in its own task view
     }[kind]
 
 
@@ -228,7 +300,7 @@ def check_against_environment(
         raise InvalidInputError(
             f"spec: a {kind} policy needs network(s) {sorted(missing)}", "spec.networks"
         )
-    allowed = {"goal"} if kind == "goal_inference" else {"policy", "value"}
+    allowed = {"goal_inference": {"goal"}, "gpl": {"q"}}.get(kind, {"policy", "value"})
     extra = set(spec.networks) - allowed
     if extra:
         raise InvalidInputError(
@@ -250,6 +322,9 @@ def build_module(spec: NetworkSpec) -> Any:
     import torch
     from torch import nn
 
+    if any(n.architecture == "gpl" for n in spec.networks.values()):
+        raise InvalidInputError("spec: a gpl network is built by trainer.gpl.GPLNetwork, not here",
+                                "spec.networks")
     act: type[nn.Module] = nn.Tanh if spec.activation == "tanh" else nn.ReLU
 
     class Subnet(nn.Module):

@@ -9,7 +9,9 @@ run their own task policies (from the store, sampled, seeded). Methods:
 - ``equal`` — the ablation (w_t = ½, weights = goal probabilities);
 - ``task`` — the task policy alone (no regard for the others);
 - ``perfect_gi`` — entropy blending told the others' true goals;
-- ``joint`` — the joint-reward learner for that exact goal combination (``env/joint/a+b+...``).
+- ``joint`` — the joint-reward learner for that exact goal combination (``env/joint/a+b+...``);
+- ``gpl`` — the GPL baseline (``env/gpl/<focal goal>``, ``trainer/gpl.py``), acting greedily in
+  this process from the task views of every agent present, one LSTM state per agent and episode.
 
 Metrics per episode: completion of the focal agent and of the others, the focal agent's and the
 team's reward, and, for methods that infer goals, whether the most probable inferred goal was the
@@ -36,7 +38,7 @@ from service.schema import ActRequest, ActResponse, OtherAgent
 from trainer import envs
 from trainer.fast import FastNetwork, PolicyActor
 
-METHODS = ("entropy", "equal", "task", "perfect_gi", "joint")
+METHODS = ("entropy", "equal", "task", "perfect_gi", "joint", "gpl")
 FOCAL = "agent_0"
 TIME_BINS = 10
 _MODES = {"entropy": "entropy", "equal": "equal", "task": "task", "perfect_gi": "entropy"}
@@ -109,6 +111,7 @@ class _TaskPolicies:
     def __init__(self, store: PolicyStore, env: str, alias: str) -> None:
         self.store, self.env, self.alias = store, env, alias
         self._nets: dict[str, FastNetwork] = {}
+        self._gpl: dict[str, Any] = {}
 
     def network(self, kind: str, goal: str) -> FastNetwork:
         key = f"{self.env}/{kind}/{goal}:{self.alias}"
@@ -116,6 +119,16 @@ class _TaskPolicies:
             loaded = self.store.load(key)
             self._nets[key] = FastNetwork(parse_spec(loaded.version.spec), loaded.tensors)
         return self._nets[key]
+
+    def gpl(self, goal: str) -> Any:
+        """The GPL network for the focal goal (``trainer.gpl.GPLNetwork``), loaded once."""
+        from trainer.gpl import load_network
+
+        key = f"{self.env}/gpl/{goal}:{self.alias}"
+        if key not in self._gpl:
+            loaded = self.store.load(key)
+            self._gpl[key] = load_network(loaded.version.spec, loaded.tensors)
+        return self._gpl[key]
 
 
 def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] = METHODS,
@@ -158,6 +171,12 @@ def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed:
         worlds.append(_World(env, others, combo, s, rng))
     joint = (policies.network("joint", JOINT_GOAL_SEPARATOR.join(combo))
              if method == "joint" else None)
+    gpl = None
+    if method == "gpl":
+        from trainer.gpl import GPLActor
+
+        gpl = GPLActor(policies.gpl(combo[0]), len(worlds), scenario.n_agents)
+    row = {id(w): k for k, w in enumerate(worlds)}
     while any(w.running for w in worlds):
         live = [w for w in worlds if w.running]
         focal_live = [w for w in live if FOCAL in w.env.agents]
@@ -165,6 +184,13 @@ def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed:
         if joint is not None:
             for w in focal_live:
                 actions[id(w)] = PolicyActor(joint, w.rng)(w.env.task_observation(FOCAL))
+        elif gpl is not None:
+            if focal_live:
+                team = [w.team() for w in focal_live]
+                chosen = gpl.act([row[id(w)] for w in focal_live], np.stack([v for v, _ in team]),
+                                 np.stack([m for _, m in team]))
+                for w, a in zip(focal_live, chosen, strict=True):
+                    actions[id(w)] = int(a)
         elif focal_live:
             answers = step([w.request(method, alias) for w in focal_live])
             for w, answer in zip(focal_live, answers, strict=True):
@@ -208,6 +234,15 @@ class _World:
         return ActRequest(self.env_name, self.combo[0], self.env.task_observation(FOCAL), others,
                           mode=_MODES[method], sample=True, seed=int(self.rng.integers(2**62)),
                           alias=alias)
+
+    def team(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every agent's task view (zeros for those not present) and who is present, agent_0 first:
+        what GPL reads each step."""
+        present = np.array([a in self.env.agents for a in self.env.possible_agents])
+        views = [self.env.task_observation(a) if p else None
+                 for a, p in zip(self.env.possible_agents, present, strict=True)]
+        shape = next(v for v in views if v is not None).shape
+        return (np.stack([np.zeros(shape, np.float32) if v is None else v for v in views]), present)
 
     @property
     def env_name(self) -> str:

@@ -13,8 +13,9 @@ def evaluate_command(
     agents: Annotated[int, typer.Option(help="Agents present (agent_0 is the focal agent).")] = 2,
     combination: Annotated[list[str] | None, typer.Option(
         "--combination", "-c", help="Goals of agent_0, agent_1, ... comma-separated (repeatable).")] = None,
-    methods: Annotated[str, typer.Option(help="Comma-separated: entropy, equal, task, perfect_gi, joint.")
-                       ] = "entropy,equal,task,perfect_gi",
+    methods: Annotated[str, typer.Option(
+        help="Comma-separated: entropy, equal, task, perfect_gi, joint, gpl.")
+    ] = "entropy,equal,task,perfect_gi",
     episodes: Annotated[int, typer.Option(help="Episodes per combination per seed.")] = 20,
     seeds: Annotated[str, typer.Option(help="Evaluation seeds, comma-separated.")] = "0,1,2,3,4",
     via: Annotated[str, typer.Option(help="inprocess | rest | grpc")] = "inprocess",

@@ -34,7 +34,7 @@ class JobSpec:
 
     id: str
     kind: str
-    """task | goal_inference | interaction | joint."""
+    """task | goal_inference | interaction | joint | gpl."""
     env: str
     goal: str
     seed: int
@@ -48,6 +48,8 @@ class JobSpec:
     """Goal inference: GIConfig's fields, plus ``stride`` of the recording."""
     needs: tuple[str, ...] = ()
     """Goals whose task policies this job reads (their versions come in ``RunContext.inputs``)."""
+    gpl: dict[str, Any] = field(default_factory=dict)
+    """GPL jobs: ``trainer.gpl.GPLConfig`` overrides."""
 
 
 @dataclass(frozen=True)
@@ -128,6 +130,37 @@ def _train_gi_job(job: JobSpec, policies: dict[str, FastNetwork], spec: dict[str
     return result.tensors(), meta
 
 
+def _train_gpl_job(job: JobSpec, partners: dict[str, FastNetwork],
+                   progress: Callable[[dict[str, float]], None]) -> tuple[dict[str, Any], dict[str, Any],
+                                                                        dict[str, Any]]:
+    """GPL beside teammates running the goal's task policy; (spec, tensors, metadata)."""
+    from trainer.gpl import GPLConfig, train_gpl
+
+    config = GPLConfig.from_dict(job.gpl)
+    result = train_gpl(partners[job.goal], config, env_options=job.env_options, episodes=job.episodes,
+                       seed=job.seed, progress=progress)
+    ep_x, ep_return = curves.downsample(result.returns)
+    _, ep_completed = curves.downsample([float(c) for c in result.completed])
+    _, ep_agents = curves.downsample(result.team_sizes)
+    keys = ("env_steps", "episodes", "q_loss", "model_loss", "model_accuracy", "mean_q", "epsilon")
+    every = max(1, len(result.updates) // 200)
+    updates = result.updates[::every]
+    summary = result.summary()
+    meta = {
+        "summary": summary,
+        "curves": {"episode": ep_x, "episode_return": ep_return, "episode_completion": ep_completed,
+                   "episode_agents_present": ep_agents,
+                   "updates": {k: [u.get(k) for u in updates] for k in keys}},
+        "hyperparameters": config.as_dict(),
+        "training_cost": {"wall_time_s": summary["wall_time_s"], "env_steps": result.env_steps,
+                          "episodes": len(result.returns), "updates": len(result.updates),
+                          "max_agents_in_training": config.max_agents,
+                          "mean_agents_present": round(float(sum(result.team_sizes))
+                                                       / max(1, len(result.team_sizes)), 3)},
+    }
+    return result.spec, result.tensors(), meta
+
+
 def _safe_name(job_id: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", job_id)
 
@@ -137,14 +170,17 @@ def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
     store = PolicyStore.open(ctx.database_url, ctx.artifact_root)
     try:
         inputs = _load_inputs(store, ctx)
-        spec = _spec_for(job)
 
         def progress(stats: dict[str, float]) -> None:
             report(job.id, stats)
 
-        if job.kind == "goal_inference":
+        if job.kind == "gpl":
+            spec, tensors, meta = _train_gpl_job(job, inputs, progress)
+        elif job.kind == "goal_inference":
+            spec = _spec_for(job)
             tensors, meta = _train_gi_job(job, inputs, spec, report)
         else:
+            spec = _spec_for(job)
             result, meta = _train_ppo_job(job, inputs, spec, progress)
             meta |= _ppo_metadata(result)
             tensors = result.tensors()

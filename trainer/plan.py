@@ -30,12 +30,13 @@ from typing import Any, Protocol
 
 from trainer.jobs import JobSpec, Report, RunContext, run_job
 
-KINDS = ("task", "goal_inference", "interaction", "joint")
+KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
 _SECTION_KEYS = {
     "task": {"goals", "episodes", "env_options", "ppo"},
     "goal_inference": {"episodes", "env_options", "fit", "goals"},
     "interaction": {"goals", "episodes", "env_options", "ppo"},
     "joint": {"goals", "episodes", "env_options", "ppo"},
+    "gpl": {"goals", "episodes", "env_options", "gpl"},
 }
 _TOP_KEYS = {"name", "env", "seeds", "alias", "ppo", "network", "env_options", *KINDS}
 
@@ -142,7 +143,7 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
         def add(kind: str, goal: str, section: dict[str, Any], needs: list[str], *, seed: int = seed,
                 task_ids: dict[str, JobSpec] = task_ids) -> JobSpec:
             where = f"{source}: [{kind}]"
-            ppo = base_ppo | _table(section, "ppo", where) if kind != "goal_inference" else {}
+            ppo = base_ppo | _table(section, "ppo", where) if kind not in ("goal_inference", "gpl") else {}
             if ppo:
                 try:
                     PPOConfig.from_dict(ppo)
@@ -156,11 +157,14 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             fit = _table(section, "fit", where) if kind == "goal_inference" else {}
             episodes = _episodes(section, where)
             inputs = {g: task_ids[g].fingerprint for g in needs}
-            fingerprint = _fingerprint({"plan": name, "env": env_name, "job": job_id, "episodes": episodes,
-                                        "options": options, "ppo": ppo, "network": network, "fit": fit,
-                                        "inputs": inputs})
+            payload = {"plan": name, "env": env_name, "job": job_id, "episodes": episodes,
+                       "options": options, "ppo": ppo, "network": network, "fit": fit, "inputs": inputs}
+            gpl = _gpl_settings(section, where) if kind == "gpl" else {}
+            if kind == "gpl":  # only here: the other kinds' fingerprints stay as they were
+                payload["gpl"] = gpl
+            fingerprint = _fingerprint(payload)
             job = JobSpec(job_id, kind, env_name, goal, seed, episodes, fingerprint, name, options, ppo,
-                          network, fit, tuple(needs))
+                          network, fit, tuple(needs), gpl)
             jobs.append(job)
             depends[job_id] = tuple(task_ids[g].id for g in needs)
             return job
@@ -191,7 +195,27 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
                 except (ValueError, AttributeError) as exc:
                     raise PlanError(f"{source}: [joint].goals: {exc}") from None
                 add("joint", combo, sections["joint"], sorted(set(parts[1:])))
+        if "gpl" in sections:
+            if env_name != "foraging":
+                raise PlanError(f"{source}: [gpl] trains on foraging only (its open-team world), "
+                                f"not {env_name!r}")
+            for goal in _goals(sections["gpl"], tuple(task_ids), f"{source}: [gpl]"):
+                if goal not in task_ids:
+                    raise PlanError(f"{source}: [gpl]: needs task policies for {[goal]}, "
+                                    "which [task] does not train")
+                add("gpl", goal, sections["gpl"], [goal])  # teammates run this goal's task policy
     return Plan(name, env_name, tuple(seeds), alias, tuple(jobs), depends)
+
+
+def _gpl_settings(section: dict[str, Any], where: str) -> dict[str, Any]:
+    from trainer.gpl import GPLConfig
+
+    settings = _table(section, "gpl", where)
+    try:
+        GPLConfig.from_dict(settings)
+    except (TypeError, ValueError) as exc:
+        raise PlanError(f"{where}.gpl: {exc}") from None
+    return settings
 
 
 def load_plan(path: str | Path) -> Plan:
