@@ -125,6 +125,112 @@ def _training_seeds(store: PolicyStore, env: str) -> int:
     return len({s for s in seeds if s is not None}) or 0
 
 
+# -- GPL (issue #9): foraging with 5 agents, GPL beside the blending framework -------------------
+# Self-contained: generate() calls gpl_section() once and adds what it returns; nothing above uses it.
+
+GPL_SCENARIO = ("foraging", 5)
+GPL_BESIDE = ("entropy", "equal", "task", "joint")
+"""The methods GPL is compared with, each only if the zoo has its policies."""
+
+
+def _gpl_cost_rows(store: PolicyStore, env: str, combo: tuple[str, ...]) -> list[str]:
+    """Training-cost rows (wall time, env steps, episodes) from the versions' own metadata."""
+
+    def latest(kind: str, goal: str | None) -> Any:
+        """The version evaluated: the one ``production`` points at (None if there is none)."""
+        from policy_store.errors import NotFoundError
+
+        try:
+            ref = f"{env}/{kind}/{goal}:production" if goal else f"{env}/{kind}:production"
+            return store.get_version(ref)
+        except NotFoundError:
+            return None
+
+    def cell(value: Any, fmt: str) -> str:
+        return "–" if value is None else format(value, fmt)
+
+    rows = []
+    blend_wall = 0.0
+    blend_steps = 0
+    for label, kind, goal in (("task policy", "task", combo[0]),
+                              ("interaction policy", "interaction", combo[0]),
+                              ("goal-inference model (fit only; its recording is not timed)",
+                               "goal_inference", None)):
+        v = latest(kind, goal)
+        if v is None:
+            continue
+        summary = v.metadata.get("summary", {})
+        wall, steps = summary.get("wall_time_s"), summary.get("env_steps")
+        episodes = summary.get("episodes", v.metadata.get("budget", {}).get("episodes"))
+        blend_wall += float(wall or 0.0)
+        blend_steps += int(steps or 0)
+        rows.append(f"| blending: {label} | {v.ref} | {cell(wall, ',.0f')} | {cell(steps, ',')} | "
+                    f"{cell(episodes, ',')} |")
+    rows.append(f"| **blending framework, all of it** | — | **{blend_wall:,.0f}** | **{blend_steps:,}** "
+                "| — |")
+    for label, kind, goal in (("joint learner, this team", "joint", JOINT_GOAL_SEPARATOR.join(combo)),
+                              ("**GPL**", "gpl", combo[0])):
+        v = latest(kind, goal)
+        if v is None:
+            continue
+        cost = v.metadata.get("training_cost") or v.metadata.get("summary", {})
+        rows.append(f"| {label} | {v.ref} | {cell(cost.get('wall_time_s'), ',.0f')} | "
+                    f"{cell(cost.get('env_steps'), ',')} | {cell(cost.get('episodes'), ',')} |")
+    return rows
+
+
+def gpl_section(store: PolicyStore, figures_dir: Path, out_dir: Path, *, episodes: int,
+                seeds: tuple[int, ...]) -> tuple[str, list[Finding]]:
+    """The "GPL" part of docs/results.md: GPL beside blending, the joint learner and task only on
+    foraging with 5 agents (CIs over evaluation seeds), and the training cost of each."""
+    env, agents = GPL_SCENARIO
+    heading = f"## GPL: graph-based policy learning on {env}, {agents} agents\n\n"
+    combo = COMBINATIONS[GPL_SCENARIO][0]
+    present = {e.name for e in store.list_environments()}
+    names = {p.name for p in store.list_policies(env=env)} if env in present else set()
+    if f"{env}/gpl/{combo[0]}" not in names:
+        return heading + "Not evaluated: the zoo has no GPL policy.\n", []
+    beside = [m for m in _available(store, env, combo) if m in GPL_BESIDE]
+    methods = ["gpl", *beside]
+    scenario = Scenario(env, agents, (combo,))
+    results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
+    target = figures_dir / f"{env}-{agents}-gpl"
+    summary = write_report(target, scenario, results, title=f"{env}, {agents} agents: GPL")
+    name = f"{env}, {agents} agents"
+    findings = []
+    for ahead, claim in (("gpl", "GPL is ahead of entropy blending (team reward)"),
+                         ("joint", "the joint learner is ahead of entropy blending (team reward)")):
+        if ahead not in summary or "entropy" not in summary:
+            continue
+        (ma, ca), (mb, cb) = _stat(summary, ahead, "team_reward"), _stat(summary, "entropy", "team_reward")
+        margin = math.hypot(0.0 if math.isnan(ca) else ca, 0.0 if math.isnan(cb) else cb)
+        diff = ma - mb
+        verdict = "yes" if diff > margin else "no — within noise" if diff >= -margin else "no — the opposite"
+        findings.append(Finding(claim, name, diff > margin,
+                                f"{ahead} {ma:.2f} ± {ca:.2f} vs entropy {mb:.2f} ± {cb:.2f}", verdict))
+    gpl_version = store.get_version(f"{env}/gpl/{combo[0]}:production")
+    cost = gpl_version.metadata.get("training_cost", {})
+    table = (target / "report.md").read_text().split("\n", 3)[3]
+    rel = target.relative_to(out_dir)
+    text = (heading
+            + "The paper (Fig. 10) finds GPL and the joint learner ahead of entropy blending in foraging "
+              "with 5 agents. GPL (`trainer/gpl.py`) was trained with at most "
+              f"{cost.get('max_agents_in_training', '?')} agents present (on average "
+              f"{cost.get('mean_agents_present', '?')}), teammates entering and leaving, and acts here "
+              f"for agent_0 among {agents}; the others run their task policies. Training seeds: "
+              f"{_training_seeds(store, env)}; "
+              f"evaluation seeds: {len(seeds)}; {episodes} episodes per seed.\n\n"
+            + table.replace("](", f"]({rel}/")
+            + "\n### Training cost\n\n"
+              "From each version's metadata (wall time on this shared 2-core machine, so indicative). "
+              "Blending needs one task and one interaction policy per goal and one goal-inference model "
+              "for any team; the joint learner is retrained per goal combination; GPL is one network "
+              "for any team but must be retrained when the teammates' policies change.\n\n"
+              "| what | version | wall time (s) | env steps | episodes |\n|---|---|---|---|---|\n"
+            + "\n".join(_gpl_cost_rows(store, env, combo)) + "\n")
+    return text, findings
+
+
 def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...] = (0, 1, 2, 3, 4),
              environments: tuple[str, ...] | None = None) -> list[Finding]:
     """Evaluate the zoo and write ``out`` (Markdown) with its figures beside it; the findings."""
@@ -157,6 +263,9 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
                             f"{_training_seeds(store, env)}; evaluation seeds: {len(seeds)}; "
                             f"{episodes} episodes per combination per seed.\n\n"
                             + table.replace("](", f"]({rel}/"))
+        gpl_text, gpl_findings = ("", []) if environments and GPL_SCENARIO[0] not in environments \
+            else gpl_section(store, figures_dir, out.parent, episodes=episodes, seeds=seeds)
+        findings += gpl_findings
         store.close()
     seed_list = ", ".join(map(str, seeds))
     lines = ["# Results: the paper's findings on our environments", "",
@@ -173,5 +282,7 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
         lines += ["", "## Reading the figures", "", f"(From `{notes.name}`, written by hand.)", "",
                   notes.read_text().strip()]
     lines += ["", "## Scenarios", "", *sections]
+    if gpl_text:
+        lines += ["", gpl_text]
     out.write_text("\n".join(lines) + "\n")
     return findings

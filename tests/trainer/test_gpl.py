@@ -1,0 +1,293 @@
+"""GPL-Q (trainer/gpl.py): the coordination graph's arithmetic, open teams, learning, storage."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policy_store.artifacts import encode_safetensors
+from policy_store.errors import InvalidInputError
+from policy_store.networks import build_module, expected_tensors, init_tensors, paper_spec, parse_spec
+from policy_store.store import PolicyStore
+from trainer.evaluate import Scenario, evaluate
+from trainer.fast import FastNetwork
+from trainer.gpl import (
+    GPLActor,
+    GPLConfig,
+    GPLNetwork,
+    OpenForaging,
+    gpl_spec,
+    joint_q,
+    load_network,
+    marginal_q,
+    open_returns,
+    train_gpl,
+)
+from trainer.plan import InlineExecutor, parse_plan, run_plan
+
+TINY = {"field_size": 5, "food_count": 1, "max_steps": 25, "max_food_level": 1, "max_player_level": 1}
+SMALL_NET = {"encoder_hidden": (64,), "type_dim": 32, "utility_hidden": (32,), "model_hidden": (32,),
+             "message_dim": 16, "pair_rank": 4}
+LEARNING = GPLConfig(**SMALL_NET, learning_rate=1e-3, gamma=0.9, parallel_envs=8, update_every=1,
+                     epsilon_fraction=0.6, max_agents=2, leave_probability=0.02, enter_probability=0.05)
+
+
+def _teammate(shape: tuple[int, ...] = (4, 5, 5), seed: int = 0) -> FastNetwork:
+    """A random-weight task policy for the teammates (what they do only has to be fixed)."""
+    spec = parse_spec(paper_spec("task", list(shape), action_count=6))
+    return FastNetwork(spec, init_tensors(spec, seed))
+
+
+def _network(input_shape: tuple[int, ...] = (4, 5, 5), seed: int = 0) -> GPLNetwork:
+    torch.manual_seed(seed)
+    return GPLNetwork(parse_spec(gpl_spec(input_shape, 6, GPLConfig(**SMALL_NET))))
+
+
+# -- the coordination graph, worked by hand ------------------------------------------------------
+
+
+def _hand_example() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Learner 0 and teammates 1, 2 (slot 3 absent, filled with junk); 2 actions, rank 1.
+
+    Q_0 = [1, 0], Q_1 = [0, 2], Q_2 = [1, 1];
+    Q_01(a0, a1) = C01[a0]·C10[a1] = [[0, 1], [0, 0]]; Q_02 = [[0, 0], [2, 2]]; Q_12 = [[0, 3], [0, 3]].
+    """
+    individual = torch.tensor([[[1.0, 0.0], [0.0, 2.0], [1.0, 1.0], [50.0, -50.0]]])
+    factors = torch.full((1, 4, 4, 2, 1), 9.0)  # junk everywhere the graph has no edge
+    c = factors[0, :, :, :, 0]
+    c[0, 1], c[1, 0] = torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0])
+    c[0, 2], c[2, 0] = torch.tensor([0.0, 2.0]), torch.tensor([1.0, 1.0])
+    c[1, 2], c[2, 1] = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 3.0])
+    probs = torch.tensor([[[0.3, 0.7], [0.5, 0.5], [0.25, 0.75], [0.9, 0.1]]])
+    mask = torch.tensor([[True, True, True, False]])
+    return individual, factors, probs, mask
+
+
+def test_marginal_q_matches_the_hand_computed_example() -> None:
+    individual, factors, probs, mask = _hand_example()
+    # a0 = 0: Q_0 1 + E[Q_1] 1 + E[Q_2] 1 + E[Q_01(0, ·)] 0.5 + E[Q_02(0, ·)] 0 + E[Q_12] 0.75·3 = 5.75
+    # a0 = 1: Q_0 0 + 1 + 1 + E[Q_01(1, ·)] 0 + E[Q_02(1, ·)] 2 + 2.25 = 6.25
+    q = marginal_q(individual, factors, probs, mask)
+    assert q.tolist() == [[5.75, 6.25]]
+
+
+def test_joint_q_and_the_marginal_agree_with_enumerating_the_joint_actions() -> None:
+    individual, factors, probs, mask = _hand_example()
+    # One joint action by hand: a = (1, 0, 1): Q_0(1) 0 + Q_1(0) 0 + Q_2(1) 1 + Q_01(1,0) 0 + Q_02(1,1) 2
+    # + Q_12(0,1) 3 = 6.
+    assert joint_q(individual, factors, torch.tensor([[1, 0, 1, 0]]), mask).item() == pytest.approx(6.0)
+    expected = torch.zeros(2)
+    for a0, a1, a2 in itertools.product(range(2), repeat=3):
+        value = joint_q(individual, factors, torch.tensor([[a0, a1, a2, 1]]), mask)[0]
+        expected[a0] += probs[0, 1, a1] * probs[0, 2, a2] * value
+    assert torch.allclose(marginal_q(individual, factors, probs, mask)[0], expected)
+
+
+def test_alone_the_learner_values_are_its_individual_utilities() -> None:
+    individual, factors, probs, _ = _hand_example()
+    alone = torch.tensor([[True, False, False, False]])
+    assert marginal_q(individual, factors, probs, alone).tolist() == [[1.0, 0.0]]
+
+
+# -- any team size -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("agents", [1, 2, 3, 4, 5])
+def test_one_network_acts_for_any_number_of_agents(agents: int) -> None:
+    net = _network()
+    batch = 3
+    obs = torch.rand(batch, agents, 4, 5, 5)
+    mask = torch.ones(batch, agents, dtype=torch.bool)
+    if agents > 2:
+        mask[1, 1] = False  # someone absent in the middle of a row
+    out, state = net(obs, mask, net.initial_state(batch, agents))
+    assert out.q.shape == (batch, 6)
+    assert out.individual.shape == (batch, agents, 6)
+    assert out.factors.shape == (batch, agents, agents, 6, 4)
+    assert out.model_logits.shape == (batch, agents, 6)
+    assert all(s.shape == (batch, agents, 32) for s in state)
+    assert torch.isfinite(out.q).all()
+    if agents > 2:
+        assert all(float(s[1, 1].detach().abs().sum()) == 0.0 for s in state)  # absent: no history kept
+    # An absent agent's view does not matter.
+    if agents > 2:
+        obs2 = obs.clone()
+        obs2[1, 1] = 7.0
+        out2, _ = net(obs2, mask, net.initial_state(batch, agents))
+        assert torch.allclose(out.q, out2.q)
+
+
+def test_open_foraging_teammates_enter_and_leave() -> None:
+    world = OpenForaging(4, TINY | {"field_size": 6, "max_steps": 200}, np.random.default_rng(3),
+                         min_agents=1, leave_probability=0.2, enter_probability=0.3)
+    views, mask = world.reset(0)
+    sizes = {int(mask.sum())}
+    for _ in range(60):
+        _, _, terminated, truncated = world.step(np.zeros(4, dtype=np.int64))
+        if terminated or truncated:
+            break
+        world.change_team()
+        views, mask = world.observe(), world.present.copy()
+        assert mask[0]
+        assert len(world.env.lbf.players) == int(mask.sum())
+        assert not views[~mask].any()  # absent slots see nothing
+        assert all(views[s, 0].sum() > 0 for s in np.flatnonzero(mask))  # own level layer set
+        sizes.add(int(mask.sum()))
+    assert len(sizes) >= 3
+
+
+# -- learning ------------------------------------------------------------------------------------
+
+
+def test_a_tiny_run_learns_on_a_tiny_field() -> None:
+    mate = _teammate()
+    trained = train_gpl(mate, LEARNING, env_options=TINY, episodes=3000, seed=0).network
+    gpl = float(np.mean(open_returns(trained, mate, LEARNING, env_options=TINY, episodes=60, seed=5)))
+    untrained = float(np.mean(open_returns(_network(seed=1), mate, LEARNING, env_options=TINY,
+                                           episodes=60, seed=5)))
+    random = float(np.mean(open_returns(None, mate, LEARNING, env_options=TINY, episodes=60, seed=5)))
+    # One food of level 1 on a 5×5 field: a learner that goes and loads it gets ~1 per episode.
+    assert gpl > max(random, untrained) + 0.2, (gpl, random, untrained)
+
+
+def test_the_same_seed_gives_the_same_weights() -> None:
+    config = GPLConfig(**SMALL_NET, parallel_envs=2, max_agents=3, leave_probability=0.05,
+                       enter_probability=0.1)
+    a = train_gpl(_teammate(), config, env_options=TINY, episodes=6, seed=4)
+    b = train_gpl(_teammate(), config, env_options=TINY, episodes=6, seed=4)
+    c = train_gpl(_teammate(), config, env_options=TINY, episodes=6, seed=5)
+    ta, tb, tc = a.tensors(), b.tensors(), c.tensors()
+    assert a.updates and ta.keys() == tb.keys()
+    assert all(np.array_equal(ta[k], tb[k]) for k in ta)
+    assert a.returns == b.returns
+    assert any(not np.array_equal(ta[k], tc[k]) for k in ta)
+
+
+# -- storage and evaluation ----------------------------------------------------------------------
+
+
+def _store(tmp_path: Path, field: int) -> PolicyStore:
+    store = PolicyStore.open(f"sqlite:///{tmp_path}/s.sqlite", f"{tmp_path}/art", check_schema=False)
+    store.upgrade()
+    view = [4, field, field]
+    store.register_environment("foraging", {"task": view, "interaction": view,
+                                            "goal_inference": [3, *view]}, 6, ["collect_food"], {},
+                               actor="test")
+    return store
+
+
+def test_a_stored_gpl_policy_loads_back_with_identical_q_values(tmp_path: Path) -> None:
+    store = _store(tmp_path, 5)
+    net = _network(seed=2)
+    spec = gpl_spec((4, 5, 5), 6, GPLConfig(**SMALL_NET))
+    tensors = {k: v.numpy() for k, v in net.state_dict_for_artifact().items()}
+    assert set(tensors) == set(expected_tensors(parse_spec(spec)))
+    version = store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors), spec,
+                             actor="test", aliases=["production"])
+    loaded = store.load("foraging/gpl/collect_food:production")
+    again = load_network(loaded.version.spec, loaded.tensors)
+    obs, mask = torch.rand(2, 3, 4, 5, 5), torch.tensor([[True, True, False], [True, True, True]])
+    with torch.no_grad():
+        q1 = net.eval()(obs, mask, net.initial_state(2, 3))[0].q
+        q2 = again(obs, mask, again.initial_state(2, 3))[0].q
+    assert torch.equal(q1, q2)
+    assert version.policy.kind.value == "gpl"
+    store.close()
+
+
+def test_gpl_specs_are_checked() -> None:
+    spec = gpl_spec((4, 5, 5), 6, GPLConfig(**SMALL_NET))
+    parsed = parse_spec(spec)
+    assert parsed.to_json() == parse_spec(parsed.to_json()).to_json()
+    bad = {**spec, "networks": {"policy": spec["networks"]["q"]}}
+    with pytest.raises(InvalidInputError, match="network 'q'"):
+        parse_spec(bad)
+    q = {k: v for k, v in spec["networks"]["q"].items() if k != "pair_rank"}
+    missing = {**spec, "networks": {"q": q}}
+    with pytest.raises(InvalidInputError, match="pair_rank"):
+        parse_spec(missing)
+    with pytest.raises(InvalidInputError, match=r"trainer\.gpl"):
+        build_module(parsed)
+
+
+def test_the_gpl_method_evaluates_with_five_agents(tmp_path: Path) -> None:
+    store = _store(tmp_path, 8)
+    task = parse_spec(paper_spec("task", [4, 8, 8], action_count=6))
+    store.register("foraging", "task", "collect_food", encode_safetensors(init_tensors(task, 0)),
+                   task.to_json(), actor="test", aliases=["production"])
+    net = _network((4, 8, 8))
+    tensors = {k: v.numpy() for k, v in net.state_dict_for_artifact().items()}
+    store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors),
+                   gpl_spec((4, 8, 8), 6, GPLConfig(**SMALL_NET)), actor="test", aliases=["production"])
+    scenario = Scenario("foraging", 5, (("collect_food",) * 5,), {"max_steps": 15})
+    results = evaluate(store, scenario, methods=["gpl"], episodes=3, seeds=[0, 1], batch=2)
+    assert [r.method for r in results] == ["gpl"] * 6
+    assert all(1 <= r.steps <= 15 for r in results)
+    store.close()
+
+
+def test_gpl_actor_keeps_one_history_per_episode() -> None:
+    net = _network()
+    actor = GPLActor(net, episodes=3, slots=2)
+    views = np.random.default_rng(0).random((2, 2, 4, 5, 5)).astype(np.float32)
+    mask = np.ones((2, 2), dtype=bool)
+    actor.act([0, 2], views, mask)
+    assert float(actor.state[0][1].abs().sum()) == 0.0  # row 1 not stepped
+    assert float(actor.state[0][0].abs().sum()) > 0.0
+
+
+def test_a_plan_trains_gpl_beside_its_task_policy_and_skips_it_when_rerun(tmp_path: Path) -> None:
+    raw = {"name": "gpl-tiny", "env": "foraging", "env_options": {"max_steps": 10},
+           "ppo": {"rollout_steps": 100, "buffer_size": 200, "update_epochs": 1},
+           "task": {"episodes": 4, "env_options": {"n_agents": 1}},
+           "gpl": {"episodes": 4, "gpl": {**{k: list(v) if isinstance(v, tuple) else v
+                                            for k, v in SMALL_NET.items()}, "parallel_envs": 2}}}
+    plan = parse_plan(raw)
+    assert [j.id for j in plan.jobs] == ["task/collect_food/seed0", "gpl/collect_food/seed0"]
+    url, root = f"sqlite:///{tmp_path}/p.sqlite", f"{tmp_path}/art"
+    store = PolicyStore.open(url, root, check_schema=False)
+    store.upgrade()
+    store.close()
+    first = run_plan(plan, database_url=url, artifact_root=root, executor=InlineExecutor(),
+                     out_dir=tmp_path)
+    assert first.ok and set(first.trained) == {j.id for j in plan.jobs}
+    again = run_plan(plan, database_url=url, artifact_root=root, executor=InlineExecutor(),
+                     out_dir=tmp_path)
+    assert again.skipped == first.trained and not again.trained
+    store = PolicyStore.open(url, root)
+    version = store.get_version(first.trained["gpl/collect_food/seed0"])
+    assert version.trained_against == (first.trained["task/collect_food/seed0"],)
+    cost = version.metadata["training_cost"]
+    assert cost["episodes"] == 4 and cost["env_steps"] > 0 and cost["wall_time_s"] > 0
+    assert version.metadata["curves"]["episode_return"]
+    store.close()
+    with pytest.raises(ValueError, match="unknown gpl setting"):
+        parse_plan(raw | {"gpl": {"episodes": 4, "gpl": {"nonsense": 1}}})
+
+
+def test_the_results_report_has_a_gpl_section(tmp_path: Path) -> None:
+    from trainer.results import gpl_section
+
+    store = _store(tmp_path, 8)
+    task = parse_spec(paper_spec("task", [4, 8, 8], action_count=6))
+    store.register("foraging", "task", "collect_food", encode_safetensors(init_tensors(task, 0)),
+                   task.to_json(), actor="test", aliases=["production"])
+    gi = parse_spec(paper_spec("goal_inference", [3, 4, 8, 8], action_count=6, goal_count=1))
+    store.register("foraging", "goal_inference", "", encode_safetensors(init_tensors(gi, 0)), gi.to_json(),
+                   actor="test", aliases=["production"])  # the engine reads the others' histories
+    docs = tmp_path / "docs"
+    empty, none = gpl_section(store, docs / "results", docs, episodes=1, seeds=(0, 1))
+    assert "Not evaluated: the zoo has no GPL policy." in empty and none == []
+    tensors = {k: v.numpy() for k, v in _network((4, 8, 8)).state_dict_for_artifact().items()}
+    store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors),
+                   gpl_spec((4, 8, 8), 6, GPLConfig(**SMALL_NET)), actor="test", aliases=["production"],
+                   metadata={"training_cost": {"wall_time_s": 12.5, "env_steps": 3400, "episodes": 9}})
+    text, _ = gpl_section(store, docs / "results", docs, episodes=1, seeds=(0, 1))
+    assert "## GPL" in text and "| gpl |" in text and "| task |" in text
+    assert "| **GPL** | foraging/gpl/collect_food@1 | 12 | 3,400 | 9 |" in text
+    assert (tmp_path / "docs" / "results" / "foraging-5-gpl" / "reward.png").exists()
+    store.close()
