@@ -18,13 +18,15 @@ The core works on log-probabilities (``log_softmax`` of logits, as the engine ha
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 
 PROB_FLOOR = 1e-12
-_LN2 = float(np.log(2.0))
+_LN2 = math.log(2.0)
+_LOG_RATIO_SAFE = -700.0  # task log-probabilities above this keep q/p finite
 
 
 class Mode(StrEnum):
@@ -120,37 +122,78 @@ def blend_log(
 ) -> Blend:
     """The rule for one step: task_logp (A,), interaction_logp (n, G, A), goal_probs (n, G).
 
-    The same arithmetic as :func:`blend_log_batch` without the batch axis and masks — this runs
-    on every served request, where each numpy call costs microseconds (the tests hold the two
+    The rule of :func:`blend_log_batch` without the batch axis and masks; it runs
+    :func:`blend_log_columns` on the interaction terms as columns (the tests hold the two
     forms equal).
     """
-    mode = Mode(mode)
-    task_logp = np.asarray(task_logp, dtype=np.float64)
-    interaction_logp = np.asarray(interaction_logp, dtype=np.float64)
-    actions = task_logp.shape[-1]
-    if interaction_logp.ndim != 3:
-        interaction_logp = interaction_logp.reshape(0, 0, actions)
-    n, goals = interaction_logp.shape[:2]
-    task_probs = np.exp(task_logp)
-    if mode is Mode.TASK or n == 0 or goals == 0:
-        return Blend(task_probs, 1.0, np.zeros((n, goals)))
-    goal_probs = np.asarray(goal_probs, dtype=np.float64).reshape(n, goals)
+    t = np.asarray(task_logp, dtype=np.float64)
+    x = np.asarray(interaction_logp, dtype=np.float64)
+    actions = t.shape[-1]
+    if x.ndim != 3:
+        x = x.reshape(0, 0, actions)
+    n, goals = x.shape[:2]
+    gp = np.asarray(goal_probs, dtype=np.float64).reshape(n * goals)
+    probs, task_weight, w_hat = blend_log_columns(t, x.reshape(n * goals, actions).T, gp, mode)
+    return Blend(np.array(probs), task_weight, w_hat.reshape(n, goals))
+
+
+def blend_log_columns(
+    task_logp: np.ndarray,
+    interaction_logp: np.ndarray,
+    goal_probs: np.ndarray,
+    mode: Mode | str = Mode.ENTROPY,
+) -> tuple[list[float], float, np.ndarray]:
+    """The rule for one step with the K = n·G interaction terms as columns, in any order.
+
+    task_logp (A,); interaction_logp (A, K), column k one agent's policy for one goal;
+    goal_probs (K,) that agent's probability of that goal, in the same order. Returns π_c as a
+    list of |A| floats, w_t and ŵ (K,).
+
+    Action-major is what the engine's forward passes give (one log-softmax down the columns of
+    all of a step's logits) and makes every sum over actions a sum of a few long rows. This runs
+    on every served request right after the forward passes have pushed numpy out of the CPU's
+    caches, where each numpy call costs several microseconds: it makes as few as it can, and
+    does the |A|-sized arithmetic in Python floats.
+    """
+    mode = mode if isinstance(mode, Mode) else Mode(mode)
+    t, x = task_logp, interaction_logp
+    k = x.shape[1]
+    tl = t.tolist()
+    if mode is Mode.TASK or k == 0:
+        return [math.exp(v) for v in tl], 1.0, np.zeros(k)
     if mode is Mode.EQUAL:
         u, task_weight = goal_probs, 0.5
     else:
-        entropy = -float(task_probs @ task_logp) / np.log(actions)
+        p = np.exp(t)
+        entropy = -sum(a * b for a, b in zip(p.tolist(), tl, strict=True)) / math.log(len(tl))
         task_weight = 1.0 - min(max(entropy, 0.0), 1.0)
-        logm = np.logaddexp(task_logp, interaction_logp) - _LN2
-        divergence = ((task_probs * (task_logp - logm)).sum(-1)
-                      + (np.exp(interaction_logp) * (interaction_logp - logm)).sum(-1)) * (0.5 / _LN2)
-        u = goal_probs * np.sqrt(np.clip(divergence, 0.0, 1.0))
+        # JSD² in nats is ½(KL(p‖m) + KL(q‖m)), m = ½(p + q). With d = log q − log p and
+        # s = log(m / p) = log(1 + q/p) − log 2: KL(p‖m) = −Σ p·s and KL(q‖m) = Σ q·(d − s), so
+        # the sum is Σ q·d − (p + q)·s — exactly 0 where q = p (d = s = 0), as it must be.
+        pc = p[:, None]
+        d = x - t[:, None]
+        q = np.exp(x)
+        # log1p(q/p) is 3 µs where logaddexp(0, d) is 15; q/p ≤ e^700 cannot overflow, and a
+        # task probability below e^-700 (absurd logits) takes the overflow-free form.
+        s = np.log1p(q / pc) if min(tl) > _LOG_RATIO_SAFE else np.logaddexp(0.0, d)
+        s -= _LN2
+        d *= q
+        q += pc
+        q *= s
+        d -= q
+        divergence = np.add.reduce(d, axis=0)
+        divergence *= 0.5 / _LN2  # base 2
+        u = goal_probs * np.sqrt(divergence.clip(0.0, 1.0, out=divergence), out=divergence)
     total = float(u.sum())
     if total <= 0.0:
-        return Blend(task_probs, 1.0, np.zeros((n, goals)))
+        return [math.exp(v) for v in tl], 1.0, np.zeros(k)
     w_hat = u / total
-    mixed = task_weight * task_logp + (1.0 - task_weight) * np.einsum("ng,nga->a", w_hat, interaction_logp)
-    mixed = np.exp(mixed - mixed.max())
-    return Blend(mixed / mixed.sum(), task_weight, w_hat)
+    mixed = [task_weight * a + (1.0 - task_weight) * b
+             for a, b in zip(tl, (x @ w_hat).tolist(), strict=True)]
+    top = max(mixed)
+    expo = [math.exp(v - top) for v in mixed]
+    norm = math.fsum(expo)
+    return [v / norm for v in expo], task_weight, w_hat
 
 
 def _safe_log(probs: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ import torch
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
 from policy_store.store import LoadedPolicy, PolicyStore
-from service.blending import Mode, blend_log
+from service.blending import Mode, blend_log_columns
 from service.config import ServiceSettings
 from service.errors import (
     InvalidRequestError,
@@ -272,71 +272,77 @@ class Engine:
             skipped = iset.skipped
         views = _views(info, others)
 
-        # The step's tensor work, in one inference-mode block; log-softmax (and GI's softmax)
-        # in float64 by torch itself, one call per output, so numpy gets blend-ready arrays.
+        # The step's tensor work in one inference-mode block. The task's and the interaction
+        # policies' logits become the columns of one (A, 1 + Gc·n) array, log-softmaxed down the
+        # columns in float64 by one torch call (along a 5-wide last axis the same call takes
+        # ~7× longer); the blending works on those columns.
+        actions = info.action_count
         with torch.inference_mode():
-            task_logp = torch.log_softmax(task.forward(torch.from_numpy(obs).unsqueeze(0))[0, 0],
-                                          -1, dtype=torch.float64).numpy()
+            z = task.forward(torch.from_numpy(obs).unsqueeze(0)).view(1, actions).T
             if gi is not None:
-                goal_probs[inferred] = torch.softmax(
-                    gi.forward(torch.from_numpy(histories))[0], -1, dtype=torch.float64).numpy()
+                inferred_probs = torch.softmax(gi.forward(torch.from_numpy(histories))[0], -1,
+                                               dtype=torch.float64).numpy()
+                if len(inferred) == len(others):
+                    goal_probs = inferred_probs
+                else:
+                    goal_probs[inferred] = inferred_probs
             if iset is not None:
                 assert iset.stack is not None
                 logits = iset.stack.forward(torch.from_numpy(views))  # (Gc, n, A)
-                inter_logp = torch.log_softmax(logits.transpose(0, 1), -1,
-                                               dtype=torch.float64).numpy()
-            else:
-                inter_logp = np.zeros((len(others), 0, info.action_count))
+                z = torch.cat((z, logits.view(-1, actions).T), 1)
+            logp = torch.log_softmax(z, 0, dtype=torch.float64).numpy()
+        task_logp = logp[:, 0]
+        inter_logp = logp[:, 1:]  # column j·n + i: goal j of the stack, other agent i
 
         if iset is None:
             covered_goals: Sequence[str] = ()
-            result = blend_log(task_logp, inter_logp, goal_probs[:, :0], mode)
+            column_probs = np.zeros(0)
         else:
             covered_goals = iset.goals
             blend_goal_probs = goal_probs if iset.all_goals else goal_probs[:, iset.goal_index]
-            result = blend_log(task_logp, inter_logp, blend_goal_probs, mode)
-        probs = result.probs
+            column_probs = blend_goal_probs.T.reshape(-1)
+        probs, task_weight, w_columns = blend_log_columns(task_logp, inter_logp, column_probs, mode)
+        weights = w_columns.reshape(len(covered_goals), len(others)).T
         action = self._choose(probs, req.sample, req.seed)
+        # Rows and names have the same lengths by construction (zip without strict: ~1 µs a dict).
         others_out = [
-            OtherResult(id=o.id, goal_probs=dict(zip(goals, gp, strict=True)),
-                        weights=dict(zip(covered_goals, w, strict=True)))
-            for o, gp, w in zip(others, goal_probs.tolist(), result.interaction_weights.tolist(),
-                                strict=True)
+            OtherResult(id=o.id, goal_probs=dict(zip(goals, gp, strict=False)),
+                        weights=dict(zip(covered_goals, w, strict=False)))
+            for o, gp, w in zip(others, goal_probs.tolist(), weights.tolist(),
+                                strict=False)
         ]
         self.stats.by_mode[mode.value] = self.stats.by_mode.get(mode.value, 0) + 1
         response = ActResponse(
-            probs=probs.tolist(),
+            probs=probs,
             action=action,
-            task_weight=float(result.task_weight),
+            task_weight=float(task_weight),
             others=others_out,
             versions=versions,
             skipped_goals=skipped,
         )
         if req.explain:
-            inter_probs = np.exp(inter_logp)
+            inter_probs = np.exp(inter_logp).T.reshape(len(covered_goals), len(others), actions)
             response = ActResponse(
                 **{**response.__dict__,
-                   "task_probs": [float(p) for p in np.exp(task_logp)],
+                   "task_probs": np.exp(task_logp).tolist(),
                    "interaction_probs": {
-                       o.id: {g: [float(p) for p in inter_probs[i, j]]
-                              for j, g in enumerate(covered_goals)}
+                       o.id: {g: inter_probs[j, i].tolist() for j, g in enumerate(covered_goals)}
                        for i, o in enumerate(others)}})
         return response
 
-    def _choose(self, probs: np.ndarray, sample: bool, seed: int | None) -> int:
+    def _choose(self, probs: list[float], sample: bool, seed: int | None) -> int:
         if not sample:
-            return int(np.argmax(probs))
+            return max(range(len(probs)), key=probs.__getitem__)
         if seed is not None and (isinstance(seed, bool) or not 0 <= seed < 2**63):
             raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
         # random.Random seeds in ~2 µs where a numpy Generator takes ~50 µs; one draw is all we need.
         draw = random.Random(seed).random() if seed is not None else self._rng.random()
-        values = probs.tolist()
-        threshold, total = draw * sum(values), 0.0
-        for action, p in enumerate(values):  # |A| is small: a plain loop beats cumsum + searchsorted
+        threshold, total = draw * sum(probs), 0.0
+        for action, p in enumerate(probs):  # |A| is small: a plain loop beats cumsum + searchsorted
             total += p
             if total > threshold:
                 return action
-        return len(values) - 1
+        return len(probs) - 1
 
     # -- resolution and loading --------------------------------------------------------------
 
