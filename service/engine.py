@@ -280,8 +280,8 @@ class Engine:
         with torch.inference_mode():
             z = task.forward(torch.from_numpy(obs).unsqueeze(0)).view(1, actions).T
             if gi is not None:
-                inferred_probs = torch.softmax(gi.forward(torch.from_numpy(histories))[0], -1,
-                                               dtype=torch.float64).numpy()
+                inferred_probs = torch.softmax(gi.forward(torch.from_numpy(histories)), -1,
+                                               dtype=torch.float64).numpy()[0]  # (k, G)
                 if len(inferred) == len(others):
                     goal_probs = inferred_probs
                 else:
