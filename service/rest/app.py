@@ -1,15 +1,17 @@
 """The REST API: ``POST /v1/act``, ``POST /v1/act/batch``, health, readiness, metrics, OpenAPI.
 
 Errors are RFC 9457 problem details (``application/problem+json``) naming the field; bad input is
-a 4xx, never a 500. Bodies are parsed straight from bytes by pydantic-core (``model_validate_json``)
-and answers encoded with orjson: the per-step path does no more work than it must.
+a 4xx, never a 500. A plainly valid body is parsed by orjson straight into numpy arrays
+(:mod:`service.rest.fastparse`); anything else by pydantic-core (``model_validate_json``), which
+gives its coercions and its errors. Answers are encoded with orjson: the per-step path does no
+more work than it must.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Awaitable, Callable, Iterator
-from typing import Any, TypeVar
+from typing import Any
 
 import orjson
 from fastapi import FastAPI, Request
@@ -18,7 +20,7 @@ from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
-from pydantic import BaseModel, ValidationError
+from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -26,11 +28,11 @@ from service.auth import Authenticator
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, PayloadTooLargeError, ServiceError
+from service.rest.fastparse import parse_act, parse_batch
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
 from service.rest.registry import registry_router
 
 PROBLEM = "application/problem+json"
-M = TypeVar("M", bound=BaseModel)
 LATENCY_BUCKETS = (0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0)
 
 
@@ -139,7 +141,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
         for code in (400, 401, 403, 404, 409, 413, 422, 503)
     }
 
-    async def read_model(request: Request, model: type[M]) -> M:
+    async def read_body(request: Request) -> bytes:
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > settings.max_body_bytes:
             raise PayloadTooLargeError(
@@ -150,10 +152,13 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
             if size > settings.max_body_bytes:
                 raise PayloadTooLargeError(f"the body is over the limit of {settings.max_body_bytes} bytes")
             chunks.append(chunk)
-        return model.model_validate_json(b"".join(chunks))
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
     def timed(route: str, handler: Callable[[Request], Awaitable[Response]]
               ) -> Callable[[Request], Awaitable[Response]]:
+        counters: dict[int, Any] = {}  # the labelled children, looked up once
+        route_latency = latency.labels(route)
+
         async def run(request: Request) -> Response:
             t0 = time.perf_counter()
             in_flight.inc()
@@ -165,28 +170,38 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
                 response = validation_problem(exc.errors())
             finally:
                 in_flight.dec()
-            requests.labels(route, str(response.status_code)).inc()
-            latency.labels(route).observe(time.perf_counter() - t0)
+            counter = counters.get(response.status_code)
+            if counter is None:
+                counter = counters[response.status_code] = requests.labels(
+                    route, str(response.status_code))
+            counter.inc()
+            route_latency.observe(time.perf_counter() - t0)
             return response
 
         return run
 
     async def _act(request: Request) -> Response:
         auth.require(request, "infer")
-        body = await read_model(request, ActRequestIn)
-        answer = engine.act(body.to_request())
+        body = await read_body(request)
+        # orjson straight to numpy when the body is plainly valid; pydantic for the rest (its
+        # coercions and its errors), as before.
+        req = parse_act(body) or ActRequestIn.model_validate_json(body).to_request()
+        answer = engine.act(req)
         return Response(orjson.dumps(answer.to_dict()), media_type="application/json")
 
     async def _act_batch(request: Request) -> Response:
         auth.require(request, "infer")
-        body = await read_model(request, ActBatchIn)
-        if len(body.requests) > settings.max_batch:
+        body = await read_body(request)
+        reqs = parse_batch(body)
+        if reqs is None:
+            reqs = [r.to_request() for r in ActBatchIn.model_validate_json(body).requests]
+        if len(reqs) > settings.max_batch:
             raise InvalidRequestError(
-                f"a batch holds at most {settings.max_batch} requests, got {len(body.requests)}",
+                f"a batch holds at most {settings.max_batch} requests, got {len(reqs)}",
                 "requests")
         # A batch can take a while: off the event loop, so single steps, health and metrics
         # keep being answered meanwhile.
-        answers = await run_in_threadpool(engine.act_batch, [r.to_request() for r in body.requests])
+        answers = await run_in_threadpool(engine.act_batch, reqs)
         return Response(orjson.dumps({"responses": [a.to_dict() for a in answers]}),
                         media_type="application/json")
 
