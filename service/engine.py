@@ -272,25 +272,26 @@ class Engine:
             skipped = iset.skipped
         views = _views(info, others)
 
-        # The step's tensor work in one inference-mode block. The task's and the interaction
-        # policies' logits become the columns of one (A, 1 + Gc·n) array, log-softmaxed down the
-        # columns in float64 by one torch call (along a 5-wide last axis the same call takes
-        # ~7× longer); the blending works on those columns.
+        # The step's tensor work. No grad mode is needed: neither the stacked weights nor the
+        # inputs (all from numpy) require grad, so no graph is recorded, and the context
+        # manager measured dearer than what it saves. The task's and the interaction policies'
+        # logits become the columns of one (A, 1 + Gc·n) array, log-softmaxed down the columns
+        # in float64 by one torch call (along a 5-wide last axis the same call takes ~7×
+        # longer); the blending works on those columns.
         actions = info.action_count
-        with torch.inference_mode():
-            z = task.forward(torch.from_numpy(obs).unsqueeze(0)).view(1, actions).T
-            if gi is not None:
-                inferred_probs = torch.softmax(gi.forward(torch.from_numpy(histories)), -1,
-                                               dtype=torch.float64).numpy()[0]  # (k, G)
-                if len(inferred) == len(others):
-                    goal_probs = inferred_probs
-                else:
-                    goal_probs[inferred] = inferred_probs
-            if iset is not None:
-                assert iset.stack is not None
-                logits = iset.stack.forward(torch.from_numpy(views))  # (Gc, n, A)
-                z = torch.cat((z, logits.view(-1, actions).T), 1)
-            logp = torch.log_softmax(z, 0, dtype=torch.float64).numpy()
+        z = task.forward(torch.from_numpy(obs[None])).view(actions, 1)
+        if gi is not None:
+            inferred_probs = torch.softmax(gi.forward(torch.from_numpy(histories)), -1,
+                                           dtype=torch.float64).numpy()[0]  # (k, G)
+            if len(inferred) == len(others):
+                goal_probs = inferred_probs
+            else:
+                goal_probs[inferred] = inferred_probs
+        if iset is not None:
+            assert iset.stack is not None
+            logits = iset.stack.forward(torch.from_numpy(views))  # (Gc, n, A)
+            z = torch.cat((z, logits.view(-1, actions).T), 1)
+        logp = torch.log_softmax(z, 0, dtype=torch.float64).numpy()
         task_logp = logp[:, 0]
         inter_logp = logp[:, 1:]  # column j·n + i: goal j of the stack, other agent i
 
@@ -551,10 +552,14 @@ def _alias(value: str) -> str:
 
 def check_vector(values: Any, shape: Sequence[int], field_name: str) -> np.ndarray:
     """A finite float32 vector of exactly prod(shape) values."""
-    try:
-        arr = np.asarray(values, dtype=np.float32)
-    except (TypeError, ValueError):
-        raise InvalidRequestError(f"{field_name}: must be a list of numbers", field_name) from None
+    if type(values) is np.ndarray and values.dtype == np.float32 and values.ndim == 1:
+        arr = values  # an in-process caller's array, or the REST fast path's
+    else:
+        try:
+            arr = np.asarray(values, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise InvalidRequestError(f"{field_name}: must be a list of numbers",
+                                      field_name) from None
     want = math.prod(shape)
     if arr.size != want or (arr.ndim != 1 and tuple(arr.shape) != tuple(shape)):
         dims = "×".join(map(str, shape))

@@ -68,8 +68,9 @@ class StackedPolicies:
         return self.forward(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """:meth:`forward_shared` for a caller already under ``torch.inference_mode`` (the engine
-        runs a step's forwards in one such block)."""
+        """:meth:`forward_shared` without a grad mode of its own: the stacked tensors never
+        require grad, so for an input that does not either no graph is recorded (the engine's
+        inputs come from numpy)."""
         batch = x.shape[0]
         if self.conv_weight is not None:
             h = self.activation(torch.nn.functional.conv2d(
