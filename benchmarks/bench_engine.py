@@ -88,10 +88,12 @@ def _case(env_name: str, others: int, goals: tuple[str, ...] | None) -> dict[str
             rounds["loop"] += time_each(loop, REPEAT // 3)
             rounds["raw_stacked"] += time_each(raw, REPEAT // 3)
         store.close()
-    figures = {k: percentiles(v) for k, v in rounds.items()}
+    figures: dict[str, Any] = {k: percentiles(v) for k, v in rounds.items()}
     e, lp, r = (figures[k]["p50_ms"] for k in ("engine", "loop", "raw_stacked"))
     figures["speedup_vs_loop"] = lp / e
     figures["ratio_to_raw_stacked"] = e / r
+    # The most any engine could gain over the loop: the forward passes alone, nothing else.
+    figures["raw_stacked_speedup_vs_loop"] = lp / r
     figures["interaction_modules"] = others * len(env_goals)
     return figures
 
@@ -164,7 +166,8 @@ def main() -> None:
         if "speedup_vs_loop" in f:
             print(f"{name}: engine p50 {f['engine']['p50_ms']:.3f} ms, loop {f['loop']['p50_ms']:.3f} ms "
                   f"({f['speedup_vs_loop']:.1f}×), raw stacked {f['raw_stacked']['p50_ms']:.3f} ms "
-                  f"(engine/raw {f['ratio_to_raw_stacked']:.2f})")
+                  f"(engine/raw {f['ratio_to_raw_stacked']:.2f}; raw alone "
+                  f"{f['raw_stacked_speedup_vs_loop']:.1f}× the loop)")
     m = figures["memory_200_policies"]
     print(f"200 policies loaded: RSS {m['rss_after_kb'] / 1024:.0f} MB (+{m['rss_growth_mb']:.0f} MB; "
           f"cache {m['cache_bytes_mb']:.0f} MB)")

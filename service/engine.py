@@ -592,7 +592,7 @@ def _beliefs(info: _EnvInfo, others: Sequence[OtherAgent]) -> tuple[np.ndarray, 
                     f"others[{i}].goal")
             out[i, k] = 1.0
         elif o.goal_probs is not None:
-            out[i] = _goal_vector(o.goal_probs, goals, f"others[{i}].goal_probs")
+            out[i] = _goal_vector(o.goal_probs, index, f"others[{i}].goal_probs")
         else:
             inferred.append(i)
     if not inferred:
@@ -648,23 +648,26 @@ def _history(values: Any, gi_shape: Sequence[int], field_name: str) -> np.ndarra
                            for k, v in enumerate(values)])
 
 
-def _goal_vector(probs: Mapping[str, float], goals: Sequence[str], field_name: str) -> np.ndarray:
+def _goal_vector(probs: Mapping[str, float], index: Mapping[str, int], field_name: str
+                 ) -> list[float]:
+    """The caller's goal probabilities as a row in the environment's goal order, normalised."""
     if not isinstance(probs, Mapping) or not probs:
         raise InvalidRequestError(f"{field_name}: must map goals to probabilities", field_name)
-    out = np.zeros(len(goals))
+    row = [0.0] * len(index)
     for goal, p in probs.items():
-        if goal not in goals:
+        k = index.get(goal) if isinstance(goal, str) else None
+        if k is None:
             raise InvalidRequestError(f"{field_name}: unknown goal {goal!r}", field_name)
         if isinstance(p, bool) or not isinstance(p, int | float) or not math.isfinite(p) or p < 0:
             raise InvalidRequestError(
                 f"{field_name}: probability of {goal!r} must be a finite number ≥ 0, got {p!r}",
                 field_name)
-        out[goals.index(goal)] = p
-    total = out.sum()
+        row[k] = float(p)
+    total = math.fsum(row)
     if abs(total - 1.0) > GOAL_PROBS_TOLERANCE:
         raise InvalidRequestError(f"{field_name}: probabilities sum to {total:.6g}, not 1",
                                   field_name)
-    return out / total
+    return [p / total for p in row]
 
 
 def _check_ids(others: Sequence[OtherAgent]) -> None:
