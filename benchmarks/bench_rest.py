@@ -27,6 +27,7 @@ from benchmarks.fixtures import COOKING_RIGHT_GOALS, build_store, case_request
 from service.client import request_to_json
 from service.engine import Engine
 from service.process import free_port
+from service.rest.fastparse import parse_act
 from service.schema import ActRequest, OtherAgent
 
 REPO = Path(__file__).resolve().parents[1]
@@ -107,11 +108,15 @@ def _case(env_name: str, others: int, history: bool, goals: tuple[str, ...] | No
             req = ActRequest(req.env, req.goal, req.observation,
                              [OtherAgent(o.id, o.observation, goal=known) for o in req.others],
                              sample=True, seed=0)
-        engine = Engine(store)
-        engine.act(req)
-        engine_p50 = percentiles(time_each(lambda: engine.act(req), 500))
-        store.close()
         body = orjson.dumps(request_to_json(req))
+        # The engine's own time on the request as the server's engine gets it: parsed from this
+        # very body (float32 arrays), so that what is left of the total is the adapter's.
+        parsed_req = parse_act(body)
+        assert parsed_req is not None
+        engine = Engine(store)
+        engine.act(parsed_req)
+        engine_p50 = percentiles(time_each(lambda: engine.act(parsed_req), 500))
+        store.close()
         batch_body = orjson.dumps({"requests": [request_to_json(req)] * 64})
         env = {**os.environ, "COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
                "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "PYTHONPATH": str(REPO),
@@ -141,6 +146,7 @@ def _case(env_name: str, others: int, history: bool, goals: tuple[str, ...] | No
             figures["ratio_p50_vs_minimal_raw"] = c / r
             figures["ratio_p50_vs_minimal_parsed"] = c / p
             figures["ratio_p50_without_engine_vs_minimal_parsed"] = (c - e) / p
+            figures["ratio_p50_without_engine_vs_minimal_raw"] = (c - e) / r
             if with_load:
                 figures["load_16_clients"] = _load(act, body)
                 figures["load_16_clients_minimal_parsed"] = _load(parsed, body)
@@ -168,7 +174,7 @@ def main() -> None:
                       f["engine_in_process"]["p50_ms"])
         print(f"{name}: /v1/act p50 {c:.3f} ms p99 {f['coexist']['p99_ms']:.3f} | minimal raw {r:.3f}, "
               f"parsed {p:.3f} | ratio {c / r:.2f} / {c / p:.2f} | engine alone {e:.3f} ms | "
-              f"without engine {(c - e) / p:.2f} | "
+              f"without engine {(c - e) / r:.2f} / {(c - e) / p:.2f} | "
               f"batch of 64: {f['batch_64']['observations_per_s']:.0f} obs/s")
         if "load_16_clients" in f:
             load = f["load_16_clients"]
