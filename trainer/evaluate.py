@@ -38,7 +38,10 @@ from service.schema import ActRequest, ActResponse, OtherAgent
 from trainer import envs
 from trainer.fast import FastNetwork, PolicyActor
 
-METHODS = ("entropy", "equal", "task", "perfect_gi", "joint", "gpl")
+METHODS = ("entropy", "equal", "task", "perfect_gi", "joint")
+"""The blending framework and its baselines: what runs when no methods are named."""
+KNOWN_METHODS = (*METHODS, "gpl")
+"""Everything ``methods`` may name; ``gpl`` (trainer/gpl.py) only on request."""
 FOCAL = "agent_0"
 TIME_BINS = 10
 _MODES = {"entropy": "entropy", "equal": "equal", "task": "task", "perfect_gi": "entropy"}
@@ -136,9 +139,9 @@ def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] =
              alias: str = "production", batch: int = 32,
              progress: Callable[[str, int, int], None] | None = None) -> list[EpisodeResult]:
     """Run ``episodes`` per combination per seed for each method; every episode's result."""
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if m not in KNOWN_METHODS]
     if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
+        raise ValueError(f"unknown method(s) {unknown}; known: {', '.join(KNOWN_METHODS)}")
     step = step or in_process(store)
     policies = _TaskPolicies(store, scenario.env, alias)
     results: list[EpisodeResult] = []
