@@ -27,6 +27,8 @@ from policy_store.networks import init_tensors, paper_spec, parse_spec
 ROOT = Path(os.environ.get("COEXIST_DEMO_DIR", "runs/demo")).resolve()
 ZOO = Path(__file__).resolve().parents[1] / "zoo"
 STEPS = 30
+ROBOT_GOAL = "tomato_lettuce"  # the left-room recipe the zoo's cooking policies learnt best
+HUMAN_GOAL = "bread_carrot"
 
 
 def _run(*args: str, expect_fail: bool = False) -> None:
@@ -63,6 +65,36 @@ def _write_policy(kind: str, env: dict[str, object], seed: int) -> list[str]:
     return ["--weights", str(weights), "--spec", str(spec_path)]
 
 
+def _latest_number(kind: str, goal: str) -> int:
+    """The highest version number of ``cooking/<kind>/<goal>`` in the store, 0 if it has none."""
+    from policy_store.store import PolicyStore
+
+    store = PolicyStore.open()
+    try:
+        page = store.list_versions(env="cooking", kind=kind, goal=goal, limit=100)
+        return max((v.number for v in page.items), default=0)
+    finally:
+        store.close()
+
+
+def _human_actor(env: Any) -> Any:
+    """The human's policy: its trained task policy from the zoo if the store has one, else random."""
+    import numpy as np
+
+    from policy_store.errors import NotFoundError
+    from policy_store.store import PolicyStore
+    from trainer.fast import FastNetwork, PolicyActor
+
+    store = PolicyStore.open()
+    try:
+        loaded = store.load(store.resolve(f"cooking/task/{HUMAN_GOAL}", "production").ref)
+    except NotFoundError:  # no trained policy in the zoo: the human moves at random
+        return lambda _obs: int(env.action_space("agent_1").sample())
+    finally:
+        store.close()
+    return PolicyActor(FastNetwork(loaded.spec, loaded.tensors), np.random.default_rng(0))
+
+
 def _serve_and_call(cooking: dict[str, Any]) -> None:
     """Register what one blended step needs, start `coexist serve`, and step an episode through it."""
     from policy_store.store import PolicyStore
@@ -76,7 +108,7 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
     print("\n# the service: a task policy for the robot (left room), interaction policies for the four "
           "right-room recipes and a goal-inference model — from the zoo where trained, else random")
     store = PolicyStore.open()
-    needed = [("task", "cucumber_onion"), ("goal_inference", "")] + [("interaction", g) for g in right_goals]
+    needed = [("task", ROBOT_GOAL), ("goal_inference", "")] + [("interaction", g) for g in right_goals]
     served = {(a.policy.kind.value, a.policy.goal) for a in store.list_aliases()
               if a.policy.env == "cooking" and a.name == "production"}
     for seed, (kind, goal) in enumerate(needed):
@@ -95,21 +127,25 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
             wait_ready(base, server)
         except RuntimeError as exc:
             raise SystemExit(f"demo: the service did not start: {exc}") from None
-        env = envs.make("cooking", n_agents=2, goals=["cucumber_onion", "bread_carrot"],
+        env = envs.make("cooking", n_agents=2, goals=[ROBOT_GOAL, HUMAN_GOAL],
                         scenario="interaction", render_mode="ansi")
         env.reset(seed=3)
+        human = _human_actor(env)
         print(f"\n$ POST {base}/v1/act, every step of a cooking episode: the robot (0, left room, "
-              "cucumber_onion) blends; the human (1, right room) cooks bread_carrot")
+              f"{ROBOT_GOAL}) blends; the human (1, right room) cooks {HUMAN_GOAL}")
         with RestClient(base) as client, EpisodeView(STEPS) as view:
             for step in range(STEPS):
                 answer = client.act(
-                    "cooking", "cucumber_onion", env.task_observation("agent_0"),
+                    "cooking", ROBOT_GOAL, env.task_observation("agent_0"),
                     others=[OtherAgent("human", env.interaction_observation("agent_0", "agent_1"),
                                        history=list(env.goal_inference_observation("agent_1")))],
                     seed=step)
                 view.update(step, str(env.render()), answer)
-                env.step({"agent_0": answer.action, "agent_1": int(env.action_space("agent_1").sample())})
-                if not env.agents:
+                actions = {"agent_0": answer.action}
+                if "agent_1" in env.agents:  # the human may have delivered its dish and left
+                    actions["agent_1"] = human(env.task_observation("agent_1"))
+                env.step(actions)
+                if "agent_0" not in env.agents:  # the robot's dish is delivered (or time is up)
                     break
         keep = os.environ.get("COEXIST_DEMO_KEEP_SERVING", "1") != "0"
         print(f"\nThe service is at {base} — API docs: {base}/docs — gRPC on {grpc}.")
@@ -144,12 +180,15 @@ def main() -> None:
     meta = ROOT / "metadata.json"
     meta.write_text(json.dumps({"seed": 1, "hyperparameters": {"lr": 3e-4, "gamma": 0.99},
                                 "metrics": {"note": "random weights for the demo"}}))
+    # The tour works on the "staging" alias, so the zoo's trained "production" versions (the ones
+    # the episode below is served from) stay as they are, whatever version numbers the zoo brought.
+    base = _latest_number("task", "tomato_lettuce")
+    first, second = f"cooking/task/tomato_lettuce@{base + 1}", f"cooking/task/tomato_lettuce@{base + 2}"
     _run("store", "register", "cooking", "task", "tomato_lettuce",
-         *_write_policy("task", cooking, 1), "--metadata", str(meta), "--alias", "production")
+         *_write_policy("task", cooking, 1), "--metadata", str(meta), "--alias", "staging")
     _run("store", "register", "cooking", "task", "tomato_lettuce", *_write_policy("task", cooking, 2))
     _run("store", "register", "cooking", "interaction", "bread_carrot",
-         *_write_policy("interaction", cooking, 3), "--trained-against",
-         "cooking/task/tomato_lettuce@1")
+         *_write_policy("interaction", cooking, 3), "--trained-against", first)
     _run("store", "register", "cooking", "task", "not_a_recipe", *_write_policy("task", cooking, 4),
          expect_fail=True)
     (ROOT / "evil.pkl").write_bytes(b"\x80\x04\x95" + bytes(32))
@@ -157,24 +196,25 @@ def main() -> None:
          str(ROOT / "evil.pkl"), "--spec", str(ROOT / "task.spec.json"), expect_fail=True)
 
     _run("store", "list", "--env", "cooking")
-    _run("store", "show", "cooking/interaction/bread_carrot@1")
-    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "production", "2", "--expect", "1")
-    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "production", "1", "--expect", "1",
-         expect_fail=True)
-    _run("store", "deprecate", "cooking/task/tomato_lettuce@1", "--reason", "superseded by @2")
-    _run("store", "alias", "resolve", "cooking/task/tomato_lettuce", "production")
+    _run("store", "show", f"cooking/interaction/bread_carrot@{_latest_number('interaction', 'bread_carrot')}")
+    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "staging", str(base + 2),
+         "--expect", str(base + 1))
+    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "staging", str(base + 1),
+         "--expect", str(base + 1), expect_fail=True)
+    _run("store", "deprecate", first, "--reason", f"superseded by @{base + 2}")
+    _run("store", "alias", "resolve", "cooking/task/tomato_lettuce", "staging")
     _run("store", "verify")
 
     from policy_store.store import PolicyStore
 
     store = PolicyStore.open()
-    digest = store.get_version("cooking/task/tomato_lettuce@2").digest
+    digest = store.get_version(second).digest
     store.close()
     victim = ROOT / "artifacts" / "sha256" / digest[:2] / digest
     data = bytearray(victim.read_bytes())
     data[-1] ^= 0xFF
     victim.write_bytes(bytes(data))
-    print("\n# flipping one byte of cooking/task/tomato_lettuce@2's artifact behind the store's back")
+    print(f"\n# flipping one byte of {second}'s artifact behind the store's back")
     _run("store", "verify", expect_fail=True)
     _run("store", "audit")
     _serve_and_call(cooking)
