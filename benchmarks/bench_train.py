@@ -220,7 +220,7 @@ def main() -> None:
                              quality=True),
         "particle_10_seeds": _compare("particle", PARTICLE_GOAL, {"n_agents": 1}, PARTICLE_EPISODES, False,
                                       CHECK_SEEDS, quality=True),
-        "cooking": _compare("cooking", COOKING_GOAL, {"n_agents": 1}, COOKING_EPISODES, True, SEEDS[:1],
+        "cooking": _compare("cooking", COOKING_GOAL, {"n_agents": 1}, COOKING_EPISODES, True, SEEDS,
                             quality=False),
     }
     path = write_result("train", figures)
