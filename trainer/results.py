@@ -36,6 +36,9 @@ COMBINATIONS: dict[tuple[str, int], tuple[tuple[str, ...], ...]] = {
 }
 
 
+JOINT_CLAIM = "blending beats the joint learner (team reward)"
+
+
 @dataclass(frozen=True)
 class Finding:
     """One claim of the paper and what was measured."""
@@ -108,7 +111,7 @@ def _findings(env: str, agents: int, summary: dict[str, Any], goal_count: int) -
     if env == "foraging":
         close("entropy and equal weighting tie (team reward)", "entropy", "equal", "team_reward", None)
     if env == "cooking":
-        cmp("blending beats the joint learner (team reward)", "entropy", "joint", "team_reward")
+        cmp(JOINT_CLAIM, "entropy", "joint", "team_reward")
     curve = summary.get("entropy", {}).get("gi_accuracy_by_time")
     if curve and goal_count > 1:  # with one goal there is nothing to infer
         points = [c for c in curve if c is not None]
@@ -256,13 +259,31 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
             results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
             target = figures_dir / f"{env}-{agents}"
             summary = write_report(target, scenario, results)
-            findings += _findings(env, agents, summary, len(store.get_environment(env).goals))
+            goal_count = len(store.get_environment(env).goals)
+            found = _findings(env, agents, summary, goal_count)
             rel = target.relative_to(out.parent)
             table = (target / "report.md").read_text().split("\n", 3)[3]
-            sections.append(f"### {env}, {agents} agents\n\nTraining seeds: "
-                            f"{_training_seeds(store, env)}; evaluation seeds: {len(seeds)}; "
-                            f"{episodes} episodes per combination per seed.\n\n"
-                            + table.replace("](", f"]({rel}/"))
+            section = (f"### {env}, {agents} agents\n\nTraining seeds: "
+                       f"{_training_seeds(store, env)}; evaluation seeds: {len(seeds)}; "
+                       f"{episodes} episodes per combination per seed.\n\n"
+                       + table.replace("](", f"]({rel}/"))
+            joint_combos = tuple(c for c, ms in runnable if "joint" in ms)
+            if "joint" not in methods and joint_combos and any(f.claim == JOINT_CLAIM for f in found):
+                # A joint learner serves only the combination it was trained for: compare it with
+                # blending on that combination alone rather than leave the claim unmeasured.
+                sub = Scenario(env, agents, joint_combos, options)
+                sub_target = figures_dir / f"{env}-{agents}-joint"
+                sub_summary = write_report(sub_target, sub, evaluate(
+                    store, sub, methods=["entropy", "joint"], episodes=episodes, seeds=seeds))
+                label = f"{env}, {agents} agents ({', '.join('+'.join(c) for c in joint_combos)})"
+                found = [f for f in found if f.claim != JOINT_CLAIM] + [
+                    Finding(f.claim, label, f.holds, f.figures, f.verdict)
+                    for f in _findings(env, agents, sub_summary, goal_count) if f.claim == JOINT_CLAIM]
+                sub_table = (sub_target / "report.md").read_text().split("\n", 3)[3]
+                section += (f"\nThe joint learner on the combination it was trained for ({label}):\n\n"
+                            + sub_table.replace("](", f"]({sub_target.relative_to(out.parent)}/"))
+            findings += found
+            sections.append(section)
         gpl_text, gpl_findings = ("", []) if environments and GPL_SCENARIO[0] not in environments \
             else gpl_section(store, figures_dir, out.parent, episodes=episodes, seeds=seeds)
         findings += gpl_findings
