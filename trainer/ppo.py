@@ -226,6 +226,54 @@ def init_network(spec: NetworkSpec, seed: int) -> Any:
     return module
 
 
+class GridForward:
+    """PPO's minibatch forward for the paper's grid networks, the module's function computed faster.
+
+    The policy's and the value network's first 3×3 convolutions run as one (their filters
+    concatenated) from the rollout's non-zero cells (:class:`trainer.sparse_conv.SparseConvolution`);
+    the layers after it are the modules' own. Gradients reach the same parameters, so the trained
+    module and its artifact are what the plain forward would give, up to float rounding.
+    """
+
+    def __init__(self, module: Any, observations: np.ndarray) -> None:
+        from trainer.sparse_conv import SparseConvolution
+
+        self.policy, self.value = module.nets["policy"], module.nets["value"]
+        self.conv = SparseConvolution(observations, self.policy.conv.kernel_size[0])
+
+    @classmethod
+    def build(cls, module: Any, observations: np.ndarray) -> GridForward | None:
+        """The fast forward if ``module`` is a policy/value pair with the same first convolution."""
+        nets = getattr(module, "nets", {})
+        if set(nets) != {"policy", "value"} or observations.ndim != 4:
+            return None
+        convs = [nets[name].conv for name in ("policy", "value")]
+        if any(c is None for c in convs):
+            return None
+        p, v = convs
+        k = p.kernel_size[0]
+        if (p.weight.shape != v.weight.shape or p.kernel_size != (k, k) or p.padding != (k // 2, k // 2)
+                or p.padding != v.padding or p.stride != (1, 1) or v.stride != (1, 1)
+                or p.dilation != (1, 1) or v.dilation != (1, 1) or p.groups != 1 or v.groups != 1):
+            return None
+        return cls(module, observations)
+
+    def __call__(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        policy, value = self.policy, self.value
+        weight = torch.cat([policy.conv.weight, value.conv.weight])
+        bias = torch.cat([policy.conv.bias, value.conv.bias])
+        features = self.conv(idx, weight, bias)
+        split = policy.conv.out_channels
+        out = {}
+        for name, net, part in (("policy", policy, features[:, :split]),
+                                ("value", value, features[:, split:])):
+            h = net.act(part).reshape(len(idx), -1)
+            for layer in net.hidden:
+                h = net.act(layer(h))
+            out[name] = net.output(h)
+        return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Rollouts
 
@@ -317,6 +365,7 @@ def update(
     generator: torch.Generator,
 ) -> dict[str, float]:
     """K epochs of minibatch gradient steps on one rollout; the last epoch's mean loss terms."""
+    grid = GridForward.build(module, rollout.observations)
     b_obs = torch.from_numpy(rollout.observations)
     b_actions = torch.from_numpy(rollout.actions)
     b_logprobs = torch.from_numpy(rollout.logprobs)
@@ -330,7 +379,7 @@ def update(
         order = torch.randperm(n, generator=generator)
         for start in range(0, n, config.minibatch_size):
             idx = order[start:start + config.minibatch_size]
-            out = module(b_obs[idx])
+            out = module(b_obs[idx]) if grid is None else grid(idx.numpy())
             terms = ppo_loss(out["policy"], out["value"].squeeze(-1), b_actions[idx], b_logprobs[idx],
                              b_advantages[idx], b_returns[idx], config, entropy_coef)
             optimizer.zero_grad(set_to_none=True)
