@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from policy_store.networks import parse_spec
+from trainer.config import from_table
 from trainer.fast import FastNetwork, PolicyActor
 from trainer.ppo import init_network
 from trainer.single_agent import NEUTRAL_ACTION
@@ -113,10 +114,7 @@ class GIConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> GIConfig:
         """From a plan's table; unknown keys are an error naming them."""
-        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"unknown goal_inference setting(s) {unknown}")
-        return cls(**values)
+        return from_table(cls, values, "goal_inference")
 
 
 @dataclass

@@ -51,6 +51,7 @@ from torch import Tensor, nn
 
 from policy_store.networks import SPEC_FORMAT, NetworkSpec, SubnetSpec, parse_spec
 from trainer import envs
+from trainer.config import from_table
 from trainer.fast import FastNetwork, PolicyActor
 
 State = tuple[Tensor, Tensor, Tensor, Tensor]
@@ -139,10 +140,7 @@ class GPLConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> GPLConfig:
         """A config from a plan's table; unknown keys are an error naming them."""
-        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"unknown gpl setting(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
-        return cls(**values)
+        return from_table(cls, values, "gpl")
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able, as kept in the version's metadata."""
@@ -169,16 +167,21 @@ def gpl_spec(input_shape: Sequence[int], action_count: int, config: GPLConfig) -
 # The network
 
 
+def _linear_stack(width: int, hidden: Sequence[int]) -> tuple[nn.ModuleList, int]:
+    """Linear layers ``width → hidden[0] → … → hidden[-1]`` and the last width."""
+    layers = []
+    for size in hidden:
+        layers.append(nn.Linear(width, size))
+        width = size
+    return nn.ModuleList(layers), width
+
+
 class _MLP(nn.Module):
     """``hidden.{i}`` layers with the activation, then a linear ``output``."""
 
     def __init__(self, width: int, hidden: Sequence[int], output: int, act: type[nn.Module]) -> None:
         super().__init__()
-        layers = []
-        for size in hidden:
-            layers.append(nn.Linear(width, size))
-            width = size
-        self.hidden = nn.ModuleList(layers)
+        self.hidden, width = _linear_stack(width, hidden)
         self.output = nn.Linear(width, output)
         self.act = act()
 
@@ -193,11 +196,7 @@ class _TypeInference(nn.Module):
 
     def __init__(self, width: int, hidden: Sequence[int], type_dim: int, act: type[nn.Module]) -> None:
         super().__init__()
-        layers = []
-        for size in hidden:
-            layers.append(nn.Linear(width, size))
-            width = size
-        self.encoder = nn.ModuleList(layers)
+        self.encoder, width = _linear_stack(width, hidden)
         self.lstm = nn.LSTMCell(width, type_dim)
         self.act = act()
 

@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from policy_store.networks import NetworkSpec, build_module, parse_spec
+from trainer.config import from_table
 from trainer.fast import FastNetwork, sample_action
 
 AnnealUnit = Literal["episodes", "env_steps", "updates"]
@@ -98,11 +99,7 @@ class PPOConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> PPOConfig:
         """A config from a plan's ``[ppo]`` table; unknown keys are an error naming them."""
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown ppo setting(s) {unknown}; known: {sorted(known)}")
-        return cls(**values)
+        return from_table(cls, values, "ppo")
 
     def as_dict(self) -> dict[str, Any]:
         """The hyperparameters as a JSON-able dict (kept in every version's metadata)."""
