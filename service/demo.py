@@ -1,11 +1,12 @@
 """`make demo`: what coexist can do so far, on an embedded SQLite store, in under a minute.
 
 It drives the real `coexist` commands in process and prints each one as an operator would type
-it: migrate a fresh store, register the built-in environments, register policies (random
-weights stand in until the trainer lands), promote one with a compare-and-set, deprecate one,
-catch a tampered artifact with `verify`, read the audit trail; then it starts `coexist serve`,
-steps a cooking episode through `/v1/act` with a live view of the kitchen, the robot's actions and
-the blending weights, and leaves the service running (``COEXIST_DEMO_KEEP_SERVING=0``: it stops).
+it: migrate a fresh store, import the zoo, register the built-in environments, register policies
+with random weights on a "staging" alias, promote one with a compare-and-set, deprecate one, catch
+a tampered artifact with `verify`, read the audit trail; then it starts `coexist serve`, steps a
+cooking episode through `/v1/act` — the robot blending the zoo's trained policies, the human
+running its trained task policy — with a live view of the kitchen, the robot's actions and the
+blending weights, and leaves the service running (``COEXIST_DEMO_KEEP_SERVING=0``: it stops).
 """
 
 from __future__ import annotations
