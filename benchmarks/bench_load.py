@@ -26,7 +26,6 @@ import multiprocessing as mp
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -35,29 +34,11 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import percentiles, write_result
-from service.process import free_port
+from service.process import free_port, spawn_serve, stop, wait_ready
 
-REPO = Path(__file__).resolve().parent.parent
 LEVELS = (1, 16, 64)
 SECONDS = float(os.environ.get("COEXIST_BENCH_LOAD_S", "5"))
 ENV_NAME = "foraging"
-
-
-def _wait_http(url: str, proc: subprocess.Popen[bytes] | None, timeout_s: float = 90) -> None:
-    import httpx
-
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"{proc.args!r} exited {proc.returncode}")
-        try:
-            if httpx.get(url, timeout=2).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"{url} did not answer")
-        time.sleep(0.1)
 
 
 def _case_payloads() -> tuple[bytes, dict[str, Any]]:
@@ -199,23 +180,15 @@ def _measure(kind: str, target: str, payload: Any, clients: int) -> dict[str, An
 @contextlib.contextmanager
 def _replica(tmp: Path, index: int) -> Iterator[tuple[int, int]]:
     rest, grpc_port = free_port(), free_port()
-    env = {**os.environ, "COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
-           "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "PYTHONPATH": str(REPO),
-           "COEXIST_TORCH_THREADS": "1"}
+    env = {"COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
+           "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "COEXIST_TORCH_THREADS": "1"}
     with (tmp / f"replica-{index}.log").open("wb") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--rest-port", str(rest),
-                                 "--grpc-port", str(grpc_port), "--log-level", "warning"],
-                                env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        proc = spawn_serve(rest, grpc_port, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
-        _wait_http(f"http://127.0.0.1:{rest}/readyz", proc)
+        wait_ready(f"http://127.0.0.1:{rest}", proc, timeout=90)
         yield rest, grpc_port
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        stop(proc)
 
 
 HAPROXY_CFG = """global
@@ -291,7 +264,7 @@ def _balancer(tmp: Path, replicas: list[tuple[int, int]]) -> Iterator[tuple[int,
         proc = subprocess.Popen([haproxy, "-f", str(cfg), "-db"], stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
         try:
-            _wait_http(f"http://127.0.0.1:{rest}/healthz", None)
+            wait_ready(f"http://127.0.0.1:{rest}", timeout=90, path="/healthz")
             yield rest, grpc_port, version.strip()
         finally:
             proc.terminate()
@@ -302,7 +275,7 @@ def _balancer(tmp: Path, replicas: list[tuple[int, int]]) -> Iterator[tuple[int,
                                                    (grpc_port, [g for _, g in replicas])],), daemon=True)
     proxy.start()
     try:
-        _wait_http(f"http://127.0.0.1:{rest}/healthz", None)
+        wait_ready(f"http://127.0.0.1:{rest}", timeout=90, path="/healthz")
         yield rest, grpc_port, "asyncio TCP proxy (benchmarks/bench_load.py), round-robin per connection"
     finally:
         proxy.terminate()

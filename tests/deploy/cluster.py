@@ -13,13 +13,13 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import httpx
 
+from service import process
 from service.process import free_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -57,19 +57,11 @@ class Replica:
 
     def wait_ready(self, timeout_s: float = 90.0) -> None:
         """Until /readyz answers 200; fails with the log if the process dies or takes too long."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            assert self.proc is not None
-            if self.proc.poll() is not None:
-                raise AssertionError(f"replica {self.index} exited {self.proc.returncode}:\n{self.log()}")
-            try:
-                if httpx.get(f"{self.base}/readyz", timeout=2).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise AssertionError(f"replica {self.index} not ready after {timeout_s} s:\n{self.log()}")
-            time.sleep(0.1)
+        assert self.proc is not None
+        try:
+            process.wait_ready(self.base, self.proc, timeout=timeout_s)
+        except RuntimeError as exc:
+            raise AssertionError(f"replica {self.index}: {exc}:\n{self.log()}") from None
 
     def signal(self, sig: signal.Signals) -> None:
         assert self.proc is not None

@@ -21,7 +21,7 @@ from typing import Any
 import httpx
 import pytest
 
-from service.process import free_port
+from service.process import free_port, stop, wait_ready
 from tests.ui.populate import REPO, populate, store_env
 
 selenium = pytest.importorskip("selenium", reason="selenium is not installed (pip install -e '.[dev]')")
@@ -48,25 +48,15 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
          "--grpc-port", str(grpc_port), "--grace", "2", "--log-level", "warning"], env=env, cwd=REPO,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
-        try:
-            if httpx.get(f"{base}/readyz").status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        assert time.monotonic() < deadline, "the server did not become ready"
-        time.sleep(0.1)
+    try:
+        wait_ready(base, proc, timeout=60)
+    except RuntimeError as exc:
+        stop(proc)
+        raise AssertionError(f"{exc}:\n{proc.stdout.read().decode() if proc.stdout else ''}") from None
     try:
         yield {"base": base, "tokens": tokens, "root": root}
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        stop(proc, timeout=15)
 
 
 @pytest.fixture(scope="module")
