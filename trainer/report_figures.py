@@ -58,11 +58,7 @@ def draw(evals: dict[str, dict[str, Any]], scaling: dict[str, Any] | None, out_d
     ax.set_ylabel("GI accuracy (dotted: chance)")
     ax.set_ylim(0, 1.02)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = out_dir / "gi_accuracy.png"
-    fig.savefig(path)
-    plt.close(fig)
-    written.append(path)
+    written.append(_save(fig, out_dir / "gi_accuracy.png"))
 
     if scaling is not None and "particle" in evals:
         points = blending_cost_by_goals(evals["particle"])
@@ -77,12 +73,18 @@ def draw(evals: dict[str, dict[str, Any]], scaling: dict[str, Any] | None, out_d
         ax.set_xlabel("goals G")
         ax.set_ylabel("training wall time (min, one worker)")
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        path = out_dir / "scaling.png"
-        fig.savefig(path)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(fig, out_dir / "scaling.png"))
     return written
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Lay out, write and close ``fig``; its path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def main(argv: list[str] | None = None) -> None:
