@@ -11,9 +11,10 @@ and delivery squares). The convolution is linear, so over one rollout it splits 
   filters: ``U @ W.T``, whose gradient with respect to ``W`` is ``U.T @ dY``, again sparse.
 
 The result equals ``conv2d(x, W, b, padding=k // 2)`` up to float rounding; :func:`dense_reference`
-is that dense call, for the tests. Measured on cooking's 27 × 9 × 7 views: the two networks'
-convolutions, forward and backward, about 2–3× faster than the dense kernels
-(``docs/training.md``, "Speed").
+is that dense call, for the tests. On cooking's 27 × 9 × 7 views a 2,048-step PPO update takes
+14–25% less time than with the dense kernels, and the cooking training speed against
+Stable-Baselines3 went from 1.7× to 2.0× (``benchmarks/results/train.json``; ``docs/training.md``,
+"Speed").
 """
 
 from __future__ import annotations
