@@ -127,15 +127,29 @@ def train_plan(
         None, "--ray-address", help="Run the jobs as Ray tasks: a cluster's address (host:6379, ray://host:"
         "10001, auto) or 'local' for a Ray instance on this machine (--jobs CPUs). The store must be "
         "reachable from every worker."),
+    only: list[str] | None = typer.Option(
+        None, "--only", help="Run just the jobs whose ids match this glob (repeatable), e.g. "
+        "'task/bread_*': a long plan split over sessions or machines. Their inputs must be in the "
+        "store or selected too."),
 ) -> None:
     """Train a plan's policies into the store; jobs already there (same plan and seed) are skipped."""
     from policy_store.config import StoreSettings
     from policy_store.errors import StoreError
-    from trainer.plan import InlineExecutor, LocalExecutor, PlanError, default_workers, load_plan, run_plan
+    from trainer.plan import (
+        InlineExecutor,
+        LocalExecutor,
+        PlanError,
+        default_workers,
+        load_plan,
+        run_plan,
+        select_jobs,
+    )
 
     with _clean_errors():
         try:
             parsed = load_plan(plan)
+            if only:
+                select_jobs(parsed, only)  # a pattern matching nothing: refused before anything runs
         except PlanError as exc:
             raise ValueError(str(exc)) from None
         settings = StoreSettings()
@@ -157,7 +171,8 @@ def train_plan(
                 executor = LocalExecutor(workers)
             try:
                 report = run_plan(parsed, database_url=url, artifact_root=artifact_root,
-                                  executor=executor, out_dir=out_dir, on_event=on_event)
+                                  executor=executor, out_dir=out_dir, on_event=on_event,
+                                  only=only)
             except StoreError as exc:
                 raise ValueError(str(exc)) from None
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -15,6 +15,7 @@ in a process pool; ``trainer.ray_executor.RayExecutor`` as Ray tasks on a cluste
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import json
 import multiprocessing
@@ -22,7 +23,7 @@ import os
 import queue
 import subprocess
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -32,10 +33,10 @@ from trainer.jobs import JobSpec, Report, RunContext, run_job
 
 KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
 _SECTION_KEYS = {
-    "task": {"goals", "episodes", "env_options", "ppo"},
+    "task": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
     "goal_inference": {"episodes", "env_options", "fit", "goals"},
-    "interaction": {"goals", "episodes", "env_options", "ppo"},
-    "joint": {"goals", "episodes", "env_options", "ppo"},
+    "interaction": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
+    "joint": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
     "gpl": {"goals", "episodes", "env_options", "gpl"},
 }
 _TOP_KEYS = {"name", "env", "seeds", "alias", "ppo", "network", "env_options", *KINDS}
@@ -79,11 +80,26 @@ def _goals(section: dict[str, Any], all_goals: tuple[str, ...], where: str) -> l
     return goals
 
 
-def _episodes(section: dict[str, Any], where: str) -> int:
-    value = section.get("episodes")
+def _episodes(section: dict[str, Any], where: str, goal: str = "") -> int:
+    """The section's ``episodes``, or its ``goal_episodes`` entry for ``goal`` when it has one."""
+    per_goal = section.get("goal_episodes", {})
+    if goal in per_goal:
+        value, key = per_goal[goal], f"goal_episodes.{goal}"
+    else:
+        value, key = section.get("episodes"), "episodes"
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise PlanError(f"{where}.episodes must be a positive integer, got {value!r}")
+        raise PlanError(f"{where}.{key} must be a positive integer, got {value!r}")
     return value
+
+
+def _check_goal_episodes(section: dict[str, Any], goals: list[str], where: str) -> None:
+    """``goal_episodes`` is a table over goals the section trains."""
+    per_goal = section.get("goal_episodes", {})
+    if not isinstance(per_goal, dict):
+        raise PlanError(f"{where}.goal_episodes must be a table of goal = episodes")
+    unknown = sorted(set(per_goal) - set(goals))
+    if unknown:
+        raise PlanError(f"{where}.goal_episodes: {unknown} not among the section's goals {goals}")
 
 
 def _table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
@@ -155,7 +171,7 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             job_id = f"{kind}/{goal}/seed{seed}" if goal else f"{kind}/seed{seed}"
             options = base_options | _table(section, "env_options", where)
             fit = _table(section, "fit", where) if kind == "goal_inference" else {}
-            episodes = _episodes(section, where)
+            episodes = _episodes(section, where, goal)
             inputs = {g: task_ids[g].fingerprint for g in needs}
             payload = {"plan": name, "env": env_name, "job": job_id, "episodes": episodes,
                        "options": options, "ppo": ppo, "network": network, "fit": fit, "inputs": inputs}
@@ -169,7 +185,9 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             depends[job_id] = tuple(task_ids[g].id for g in needs)
             return job
 
-        for goal in _goals(sections["task"], env_goals, f"{source}: [task]"):
+        task_goals = _goals(sections["task"], env_goals, f"{source}: [task]")
+        _check_goal_episodes(sections["task"], task_goals, f"{source}: [task]")
+        for goal in task_goals:
             if goal not in env_goals:
                 raise PlanError(f"{source}: [task].goals: unknown goal {goal!r} of {env_name!r}")
             try:
@@ -181,7 +199,9 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             gi = sections["goal_inference"]
             add("goal_inference", "", gi, _goals(gi, tuple(task_ids), f"{source}: [goal_inference]"))
         if "interaction" in sections:
-            for goal in _goals(sections["interaction"], tuple(task_ids), f"{source}: [interaction]"):
+            inter_goals = _goals(sections["interaction"], tuple(task_ids), f"{source}: [interaction]")
+            _check_goal_episodes(sections["interaction"], inter_goals, f"{source}: [interaction]")
+            for goal in inter_goals:
                 add("interaction", goal, sections["interaction"], [goal])
         if "joint" in sections:
             from trainer.joint import parse_combination
@@ -189,6 +209,7 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             combos = sections["joint"].get("goals")
             if not isinstance(combos, list) or not combos:
                 raise PlanError(f"{source}: [joint].goals must list goal combinations like \"g0+g1\"")
+            _check_goal_episodes(sections["joint"], combos, f"{source}: [joint]")
             for combo in combos:
                 try:
                     parts = parse_combination(combo)
@@ -216,6 +237,19 @@ def _gpl_settings(section: dict[str, Any], where: str) -> dict[str, Any]:
     except (TypeError, ValueError) as exc:
         raise PlanError(f"{where}.gpl: {exc}") from None
     return settings
+
+
+def select_jobs(plan: Plan, patterns: Sequence[str]) -> set[str]:
+    """The ids of the jobs matching any of ``patterns`` (shell globs on job ids, e.g.
+    ``task/bread_*``); a pattern matching no job is a PlanError naming the ids there are."""
+    selected: set[str] = set()
+    for pattern in patterns:
+        hits = {j.id for j in plan.jobs if fnmatch.fnmatchcase(j.id, pattern)}
+        if not hits:
+            raise PlanError(f"--only {pattern!r} matches no job of plan {plan.name!r}; its jobs: "
+                            f"{', '.join(j.id for j in plan.jobs)}")
+        selected |= hits
+    return selected
 
 
 def load_plan(path: str | Path) -> Plan:
@@ -399,8 +433,14 @@ def run_plan(
     out_dir: str | Path,
     actor: str = "trainer",
     on_event: ProgressHook | None = None,
+    only: Sequence[str] | None = None,
 ) -> PlanReport:
-    """Run every job of ``plan`` whose result is not in the store yet, inputs before their users."""
+    """Run every job of ``plan`` whose result is not in the store yet, inputs before their users.
+
+    With ``only`` (globs on job ids, :func:`select_jobs`), just the matching jobs run: a long plan
+    split over machines or sessions. Their inputs must be in the store or selected too; a job
+    whose input is neither fails with that said, and nothing else is trained for it.
+    """
     from policy_store.store import PolicyStore
 
     notify: ProgressHook = on_event or (lambda job_id, event, details: None)
@@ -418,8 +458,16 @@ def run_plan(
     finally:
         store.close()
 
+    selected = select_jobs(plan, only) if only else {j.id for j in plan.jobs}
     base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias)
-    pending = [j for j in plan.jobs if j.id not in done]
+    pending = [j for j in plan.jobs if j.id not in done and j.id in selected]
+    for job in list(pending):
+        absent = [d for d in plan.depends.get(job.id, ()) if d not in done and d not in selected]
+        if absent:
+            pending.remove(job)
+            report.failed[job.id] = (f"its input {', '.join(absent)} is not in the store and not "
+                                     "among the jobs --only selects")
+            notify(job.id, "failed", {"error": report.failed[job.id]})
     running: dict[Future[dict[str, Any]], JobSpec] = {}
     try:
         while pending or running:

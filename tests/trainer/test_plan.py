@@ -23,6 +23,7 @@ from trainer.plan import (
     load_plan,
     parse_plan,
     run_plan,
+    select_jobs,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -46,10 +47,11 @@ def _digests(store: PolicyStore) -> dict[str, str]:
 
 def test_every_shipped_plan_parses_into_the_papers_graph() -> None:
     budgets = {"cooking": 6000, "particle": 200, "foraging": 1000}
+    longer = {"bread_tomato", "bread_carrot", "bread_banana", "bread_pepper"}  # cooking's right room
     for env, episodes in budgets.items():
         plan = load_plan(ROOT / "trainer" / "plans" / f"{env}.toml")
         tasks = [j for j in plan.jobs if j.kind == "task"]
-        assert tasks and all(j.episodes == episodes for j in tasks)
+        assert tasks and all(j.episodes == (10000 if j.goal in longer else episodes) for j in tasks)
         for job in plan.jobs:
             if job.kind != "task":
                 assert plan.depends[job.id] and all(d.startswith("task/") for d in plan.depends[job.id])
@@ -141,6 +143,9 @@ def _tiny_raw() -> dict[str, Any]:
     (lambda r: r["interaction"].update(goals=["c2"]), r"needs task policies for \['c2'\]"),
     (lambda r: r["joint"].update(goals=["a0"]), "joined by"),
     (lambda r: r.update(env="kitchen"), "unknown environment"),
+    (lambda r: r["task"].update(goal_episodes={"c2": 5}), r"goal_episodes: \['c2'\] not among"),
+    (lambda r: r["task"].update(goal_episodes={"a0": -1}), "goal_episodes.a0 must be a positive"),
+    (lambda r: r["joint"].update(goal_episodes=3), "goal_episodes must be a table"),
 ])
 def test_bad_plans_are_refused_naming_the_problem(change: Any, message: str) -> None:
     raw = _tiny_raw()
@@ -160,3 +165,51 @@ def test_fingerprints_change_with_settings_and_inputs() -> None:
     raw = _tiny_raw()
     raw["joint"]["episodes"] = 11
     assert {j.id for j in parse_plan(raw).jobs if j.fingerprint != fp[j.id]} == {"joint/e4+a0/seed0"}
+
+
+def test_goal_episodes_override_one_goals_budget_and_only_its_fingerprint() -> None:
+    base = parse_plan(_tiny_raw())
+    raw = _tiny_raw()
+    raw["task"]["goal_episodes"] = {"e4": 30}
+    changed = parse_plan(raw)
+    assert {j.id: j.episodes for j in changed.jobs if j.kind == "task"} == {
+        "task/a0/seed0": 20, "task/e4/seed0": 30}
+    moved = {j.id for j, k in zip(base.jobs, changed.jobs, strict=True) if j.fingerprint != k.fingerprint}
+    # e4's task policy and what reads it: GI (the joint learner pursues e4 itself and reads a0's).
+    assert moved == {"task/e4/seed0", "goal_inference/seed0"}
+
+
+def test_only_runs_the_selected_jobs_and_then_their_dependents(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path}/s.sqlite"
+    store = _store(url, tmp_path)
+    plan = load_plan(TINY)
+    with pytest.raises(PlanError, match="matches no job"):
+        select_jobs(plan, ["task/zz*"])
+
+    def run(only: list[str]) -> PlanReport:
+        return run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),
+                        executor=InlineExecutor(), out_dir=tmp_path / "run", only=only)
+
+    # The interaction job alone: its task policy is neither in the store nor selected.
+    first = run(["interaction/*"])
+    assert not first.trained and set(first.failed) == {"interaction/a0/seed0"}
+    assert "task/a0/seed0 is not in the store" in first.failed["interaction/a0/seed0"]
+    assert not store.list_versions(limit=10).items  # nothing written
+
+    second = run(["task/a0/*"])
+    assert second.ok and set(second.trained) == {"task/a0/seed0"}
+    third = run(["interaction/*", "joint/*"])  # joint needs only a0's task policy (e4 is the learner's)
+    assert third.ok and set(third.trained) == {"interaction/a0/seed0", "joint/e4+a0/seed0"}
+    assert set(third.skipped) == {"task/a0/seed0"}
+    rest = run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),
+                    executor=InlineExecutor(), out_dir=tmp_path / "run")
+    assert set(rest.trained) == {"task/e4/seed0", "goal_inference/seed0"}
+    assert len(store.list_versions(limit=100).items) == 5
+    store.close()
+
+
+def test_the_cli_refuses_an_only_pattern_that_matches_nothing(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(TINY),
+           "--database-url", f"sqlite:///{tmp_path}/s.sqlite", "--only", "tasks/*", "--no-progress"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--only 'tasks/*' matches no job" in out.stderr
