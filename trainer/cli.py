@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -206,6 +207,10 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
             fields["ret"] = f"return {stats['mean_return']:.3g}"
         bars.update(tasks[job_id], **fields)
 
+    if not enabled:  # a log instead: one line per job event, progress at most once a minute
+        yield _event_log(plan), lambda job_id, stats: _event_log_progress(plan, job_id, stats)
+        return
+
     def on_event(job_id: str, event: str, details: dict[str, Any]) -> None:
         task = tasks[job_id]
         if event == "started":
@@ -220,3 +225,46 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
 
     with bars:
         yield on_event, on_progress
+
+
+PROGRESS_LOG_INTERVAL_S = 60.0
+_last_logged: dict[str, float] = {}
+
+
+def _log_line(text: str) -> None:
+    typer.echo(f"{time.strftime('%H:%M:%S')} {text}", err=True)
+
+
+def _event_log_progress(plan: Any, job_id: str, stats: dict[str, float]) -> None:
+    """A job's progress as a log line, at most one per job per PROGRESS_LOG_INTERVAL_S."""
+    now = time.monotonic()
+    if now - _last_logged.get(job_id, -PROGRESS_LOG_INTERVAL_S) < PROGRESS_LOG_INTERVAL_S:
+        return
+    _last_logged[job_id] = now
+    parts = [f"{job_id}: {stats.get('episodes', 0):.0f}/{plan.job(job_id).episodes} episodes"]
+    if "steps_per_s" in stats:
+        parts.append(f"{stats['steps_per_s']:,.0f} steps/s")
+    for key, label in (("mean_return", "return"), ("completion_rate", "completion")):
+        value = stats.get(key)
+        if value is not None and value == value:
+            parts.append(f"{label} {value:.3g}")
+    _log_line(", ".join(parts))
+
+
+def _event_log(plan: Any) -> Any:
+    """``--no-progress``: plan events as log lines on stderr (for runs under nohup, CI, a pipe)."""
+
+    def on_event(job_id: str, event: str, details: dict[str, Any]) -> None:
+        if event == "progress":
+            _event_log_progress(plan, job_id, details)
+        elif event == "started":
+            _log_line(f"{job_id}: started, {details.get('episodes')} episodes")
+        elif event in ("skipped", "finished"):
+            summary = details.get("summary") or {}
+            extra = "".join(f", {k} {summary[k]:.3g}" for k in ("wall_time_s", "final_completion_rate")
+                            if isinstance(summary.get(k), int | float))
+            _log_line(f"{job_id}: {event} {details.get('ref', '')}{extra}")
+        elif event == "failed":
+            _log_line(f"{job_id}: failed: {details.get('error')}")
+
+    return on_event

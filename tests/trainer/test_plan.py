@@ -213,3 +213,21 @@ def test_the_cli_refuses_an_only_pattern_that_matches_nothing(tmp_path: Path) ->
            "--database-url", f"sqlite:///{tmp_path}/s.sqlite", "--only", "tasks/*", "--no-progress"]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--only 'tasks/*' matches no job" in out.stderr
+
+
+def test_no_progress_logs_one_line_per_job_event(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path}/s.sqlite"
+    _store(url, tmp_path).close()
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(TINY),
+           "--database-url", url, "--artifact-root", str(tmp_path / "artifacts"), "--jobs", "1",
+           "--no-progress", "--out", str(tmp_path / "run"), "--only", "task/*"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = out.stderr.splitlines()
+    for job in ("task/a0/seed0", "task/e4/seed0"):
+        assert any(f"{job}: started, 20 episodes" in line for line in lines), lines
+        finished = [line for line in lines if f"{job}: finished particle/task/" in line]
+        assert len(finished) == 1 and "wall_time_s" in finished[0], lines
+        progress = [line for line in lines if f"{job}: " in line and "/20 episodes" in line]
+        assert len(progress) == 1  # at most one a minute: the first report only
+    assert "2 trained, 0 skipped, 0 failed" in out.stdout
