@@ -231,3 +231,25 @@ def test_no_progress_logs_one_line_per_job_event(tmp_path: Path) -> None:
         progress = [line for line in lines if f"{job}: " in line and "/20 episodes" in line]
         assert len(progress) == 1  # at most one a minute: the first report only
     assert "2 trained, 0 skipped, 0 failed" in out.stdout
+
+
+def test_a_plan_split_over_two_stores_resumes_from_an_exported_zoo(tmp_path: Path) -> None:
+    from policy_store.zoo import export_zoo, import_zoo
+
+    plan = load_plan(TINY)
+    first_url, second_url = f"sqlite:///{tmp_path}/a.sqlite", f"sqlite:///{tmp_path}/b.sqlite"
+    first, second = _store(first_url, tmp_path / "a"), _store(second_url, tmp_path / "b")
+    done = run_plan(plan, database_url=first_url, artifact_root=str(tmp_path / "a" / "artifacts"),
+                    executor=InlineExecutor(), out_dir=tmp_path / "run", only=["task/*"])
+    assert done.ok and len(done.trained) == 2
+    export_zoo(first, tmp_path / "carry", envs=["particle"])
+    import_zoo(second, tmp_path / "carry", actor="test")
+    rest = run_plan(plan, database_url=second_url, artifact_root=str(tmp_path / "b" / "artifacts"),
+                    executor=InlineExecutor(), out_dir=tmp_path / "run")
+    assert rest.ok and set(rest.skipped) == {"task/a0/seed0", "task/e4/seed0"}
+    assert set(rest.trained) == {"goal_inference/seed0", "interaction/a0/seed0", "joint/e4+a0/seed0"}
+    interaction = second.get_version(rest.trained["interaction/a0/seed0"])
+    partner = second.get_version(interaction.trained_against[0])
+    assert partner.digest == first.get_version(done.trained["task/a0/seed0"]).digest
+    first.close()
+    second.close()
