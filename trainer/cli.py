@@ -132,6 +132,9 @@ def train_plan(
         None, "--only", help="Run just the jobs whose ids match this glob (repeatable), e.g. "
         "'task/bread_*': a long plan split over sessions or machines. Their inputs must be in the "
         "store or selected too."),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Only say which jobs are in the store, which would run and which "
+        "wait for an input that nothing provides; train nothing."),
 ) -> None:
     """Train a plan's policies into the store; jobs already there (same plan and seed) are skipped."""
     from policy_store.config import StoreSettings
@@ -155,6 +158,9 @@ def train_plan(
             raise ValueError(str(exc)) from None
         settings = StoreSettings()
         url = database_url or settings.database_url
+        if dry_run:
+            _print_status(parsed, url, artifact_root, only)
+            return
         out_dir = out or Path("runs") / parsed.name
         workers = jobs or default_workers()
         with _plan_progress(parsed, enabled=progress) as (on_event, report_inline):
@@ -188,13 +194,33 @@ def train_plan(
             raise typer.Exit(code=1)
 
 
+def _print_status(plan: Any, url: str, artifact_root: str | None, only: list[str] | None) -> None:
+    from policy_store.errors import StoreError
+    from policy_store.store import PolicyStore
+    from trainer.plan import plan_status
+
+    try:
+        store = PolicyStore.open(url, artifact_root)
+    except StoreError as exc:
+        raise ValueError(str(exc)) from None
+    try:
+        rows = plan_status(plan, store, only)
+    finally:
+        store.close()
+    for row in rows:
+        detail = row["ref"] or ", ".join(row.get("waits_for", []))
+        typer.echo(f"{row['job']:<44} {row['episodes']:>6} episodes  {row['state']:<12} {detail}")
+    counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "to run", "blocked", "not selected")}
+    typer.echo(", ".join(f"{n} {s}" for s, n in counts.items() if n))
+
+
 @contextmanager
 def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
     """One rich progress bar per job (episodes, steps/s, current return), fed by plan events."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     bars = Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[speed]:>12} {task.fields[ret]:>14} {task.fields[state]}"),
+                    TextColumn("{task.fields[speed]:>12} {task.fields[ret]:>28} {task.fields[state]}"),
                     TimeElapsedColumn(), disable=not enabled)
     tasks = {j.id: bars.add_task(j.id, total=j.episodes, start=False, speed="", ret="", state="waiting")
              for j in plan.jobs}
@@ -205,6 +231,9 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
             fields["speed"] = f"{stats['steps_per_s']:,.0f} st/s"
         if stats.get("mean_return") == stats.get("mean_return") and "mean_return" in stats:
             fields["ret"] = f"return {stats['mean_return']:.3g}"
+            done = stats.get("completion_rate")
+            if done is not None and done == done:
+                fields["ret"] += f", {done:.0%} complete"
         bars.update(tasks[job_id], **fields)
 
     if not enabled:  # a log instead: one line per job event, progress at most once a minute

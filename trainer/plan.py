@@ -420,6 +420,29 @@ def register_environment(store: Any, env_name: str, actor: str) -> None:
                                spec["goals"], spec["options"], actor=actor)
 
 
+def plan_status(plan: Plan, store: Any, only: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Each job's state against ``store``: ``done`` (with its ref), ``to run``, ``not selected``
+    (``only`` leaves it out) or ``blocked`` (an input is neither in the store nor to run)."""
+    selected = select_jobs(plan, only) if only else {j.id for j in plan.jobs}
+    refs = {job.id: find_existing(store, job) for job in plan.jobs}
+    rows, will_exist = [], {j for j, r in refs.items() if r is not None}
+    for job in plan.jobs:  # dependency order: inputs come first
+        row: dict[str, Any] = {"job": job.id, "episodes": job.episodes, "ref": refs[job.id]}
+        if refs[job.id] is not None:
+            row["state"] = "done"
+        elif job.id not in selected:
+            row["state"] = "not selected"
+        else:
+            missing = [d for d in plan.depends.get(job.id, ()) if d not in will_exist]
+            row["state"] = "blocked" if missing else "to run"
+            if missing:
+                row["waits_for"] = missing
+            else:
+                will_exist.add(job.id)
+        rows.append(row)
+    return rows
+
+
 ProgressHook = Callable[[str, str, dict[str, Any]], None]
 """(job id, event: skipped | started | progress | finished | failed, details)."""
 

@@ -253,3 +253,24 @@ def test_a_plan_split_over_two_stores_resumes_from_an_exported_zoo(tmp_path: Pat
     assert partner.digest == first.get_version(done.trained["task/a0/seed0"]).digest
     first.close()
     second.close()
+
+
+def test_dry_run_says_what_is_done_what_would_run_and_what_waits(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path}/s.sqlite"
+    store = _store(url, tmp_path)
+    plan = load_plan(TINY)
+    assert run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),
+                    executor=InlineExecutor(), out_dir=tmp_path / "run", only=["task/a0/*"]).ok
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(TINY),
+           "--database-url", url, "--artifact-root", str(tmp_path / "artifacts"), "--dry-run",
+           "--only", "interaction/*", "--only", "goal_inference/*"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    state = {line.split()[0]: line for line in out.stdout.splitlines() if "/seed0" in line}
+    assert "done" in state["task/a0/seed0"] and "particle/task/a0@1" in state["task/a0/seed0"]
+    assert "to run" in state["interaction/a0/seed0"]
+    assert "blocked" in state["goal_inference/seed0"] and "task/e4/seed0" in state["goal_inference/seed0"]
+    assert "not selected" in state["task/e4/seed0"] and "not selected" in state["joint/e4+a0/seed0"]
+    assert out.stdout.splitlines()[-1] == "1 done, 1 to run, 1 blocked, 2 not selected"
+    assert len(store.list_versions(limit=10).items) == 1  # nothing trained
+    store.close()
