@@ -82,16 +82,24 @@ class FastNetwork:
         tensors = {k: v.numpy() for k, v in module.state_dict_for_artifact().items()}
         return cls(spec, tensors)
 
-    def forward(self, name: str, observation: np.ndarray) -> np.ndarray:
-        """The raw output of sub-network ``name`` for one observation (any shape, flat size fits)."""
+    def _patches(self, sub: _FastSubnet, observation: np.ndarray) -> np.ndarray:
+        """The im2col patch matrix of one observation for ``sub``'s convolution."""
+        assert sub.index is not None and sub.padded is not None
+        c, h, w = self.spec.input_shape
+        pad = sub.spec.conv_kernel // 2
+        sub.padded[:, pad:pad + h, pad:pad + w] = np.asarray(observation, dtype=np.float32).reshape(c, h, w)
+        return sub.padded.reshape(-1)[sub.index]
+
+    def forward(self, name: str, observation: np.ndarray, patches: np.ndarray | None = None) -> np.ndarray:
+        """The raw output of sub-network ``name`` for one observation (any shape, flat size fits);
+        ``patches``: its im2col matrix when already gathered for another sub-network."""
         sub = self._nets[name]
         x = np.asarray(observation, dtype=np.float32)
         if sub.conv_weight is not None:
-            assert sub.index is not None and sub.padded is not None and sub.conv_bias is not None
-            c, h, w = self.spec.input_shape
-            pad = sub.spec.conv_kernel // 2
-            sub.padded[:, pad:pad + h, pad:pad + w] = x.reshape(c, h, w)
-            x = self._act(sub.conv_weight @ sub.padded.reshape(-1)[sub.index] + sub.conv_bias[:, None])
+            assert sub.conv_bias is not None
+            if patches is None:
+                patches = self._patches(sub, x)
+            x = self._act(sub.conv_weight @ patches + sub.conv_bias[:, None])
         x = x.reshape(-1)
         last = len(sub.weights) - 1
         for i, (weight, bias) in enumerate(zip(sub.weights, sub.biases, strict=True)):
@@ -107,6 +115,17 @@ class FastNetwork:
     def value(self, observation: np.ndarray) -> float:
         """The critic's state value."""
         return float(self.forward("value", observation)[0])
+
+    def logits_and_value(self, observation: np.ndarray) -> tuple[np.ndarray, float]:
+        """:meth:`logits` and :meth:`value` of one observation; when both networks start with the
+        same convolution shape, its patch matrix (the costly gather) is built once for the two."""
+        policy, value = self._nets["policy"], self._nets["value"]
+        patches = None
+        if (policy.conv_weight is not None and value.conv_weight is not None
+                and policy.spec.conv_kernel == value.spec.conv_kernel):
+            patches = self._patches(policy, observation)
+        return (self.forward("policy", observation, patches),
+                float(self.forward("value", observation, patches)[0]))
 
 
 def log_softmax(logits: np.ndarray) -> np.ndarray:

@@ -319,8 +319,8 @@ class _Runner:
         n, finished = 0, 0
         while n < cap:
             obs[n] = self.observation
-            values[n] = net.value(self.observation)
-            action, logprob = sample_action(net.logits(self.observation), self.rng)
+            logits, values[n] = net.logits_and_value(self.observation)
+            action, logprob = sample_action(logits, self.rng)
             next_obs, reward, terminated, truncated, info = self.env.step(action)
             actions[n], logprobs[n] = action, logprob
             self.episode_return += reward

@@ -27,6 +27,8 @@ def test_fast_forward_equals_the_torch_module(shape: tuple[int, ...], conv: bool
             out = module(torch.from_numpy(x)[None])
         np.testing.assert_allclose(fast.logits(x), out["policy"][0].numpy(), rtol=1e-4, atol=1e-5)
         assert fast.value(x) == pytest.approx(float(out["value"][0, 0]), rel=1e-4, abs=1e-5)
+        logits, value = fast.logits_and_value(x)  # the shared patch matrix changes nothing
+        assert np.array_equal(logits, fast.logits(x)) and value == fast.value(x)
 
 
 def test_views_of_the_module_follow_in_place_updates() -> None:
