@@ -8,7 +8,8 @@ plan's versions from the store — the same ones a rerun of the plan would skip 
 - **goal inference**: the accuracy by tenth of normalised episode time kept with the model;
 - **interaction policies**: the partner's completion rate and return when ``agent_0`` runs the
   interaction policy for the partner's goal, against the same episodes (same seeds, same partner
-  draws) with ``agent_0`` standing still — "the partner alone";
+  draws) with ``agent_0`` standing still — "the partner alone" — and acting uniformly at random
+  — "a random helper", the floor a learnt helper should clear;
 - **cost**: each job's wall time and env steps from its version's metadata.
 
 Run: ``python -m trainer.evaluate_training PLAN --database-url URL --artifact-root DIR --out JSON``.
@@ -93,7 +94,10 @@ def evaluate_interaction(store: PolicyStore, job: JobSpec, ref: str, task_ref: s
     rng = np.random.default_rng([job.seed, 13])
     helped = _run_episodes(_partner_view(job, partner), PolicyActor(helper, rng), episodes)
     alone = _run_episodes(_partner_view(job, partner), lambda obs: NEUTRAL_ACTION, episodes)
-    return {"ref": ref, "partner": task_ref, "helped": helped, "alone": alone,
+    coin = np.random.default_rng([job.seed, 17])
+    view = _partner_view(job, partner)
+    random = _run_episodes(view, lambda obs: int(coin.integers(view.action_count)), episodes)
+    return {"ref": ref, "partner": task_ref, "helped": helped, "alone": alone, "random_helper": random,
             "completion_gain": helped["completion_rate"] - alone["completion_rate"],
             "return_gain": helped["mean_return"] - alone["mean_return"]}
 
@@ -144,6 +148,7 @@ def evaluate_plan(plan: Plan, store: PolicyStore, episodes: int) -> dict[str, An
         "partner_completion_alone": _mean([h["alone"]["completion_rate"] for h in helps]),
         "partner_return_helped": _mean([h["helped"]["mean_return"] for h in helps]),
         "partner_return_alone": _mean([h["alone"]["mean_return"] for h in helps]),
+        "partner_completion_random_helper": _mean([h["random_helper"]["completion_rate"] for h in helps]),
         "interaction_policies_raising_partner_return": sum(h["return_gain"] > 0 for h in helps),
         "interaction_policies": len(out["interaction"]),
     }

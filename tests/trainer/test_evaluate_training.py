@@ -30,6 +30,9 @@ def test_the_tiny_plans_policies_are_evaluated_reproducibly(tmp_path: Path) -> N
     helped = figures["interaction"]["a0"]
     assert helped["partner"] == "particle/task/a0@1"
     assert helped["return_gain"] == helped["helped"]["mean_return"] - helped["alone"]["mean_return"]
+    random = helped["random_helper"]  # the floor: a helper acting uniformly at random
+    assert random["mean_length"] == 10 and random["mean_return"] != helped["alone"]["mean_return"]
+    assert figures["aggregate"]["partner_completion_random_helper"] == random["completion_rate"]
     assert len(figures["goal_inference"]["accuracy_by_time"]) == 10
     assert set(figures["wall_time_s_by_kind"]) == {"task", "goal_inference", "interaction", "joint"}
     assert figures["joint"]["e4+a0"]["training_cost"]["env_steps"] == 100
