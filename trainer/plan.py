@@ -471,26 +471,24 @@ def run_plan(
     store = PolicyStore.open(database_url, artifact_root)
     try:
         register_environment(store, plan.env, actor)
-        done: dict[str, str] = {}
-        for job in plan.jobs:
-            ref = find_existing(store, job)
-            if ref is not None:
-                done[job.id] = ref
-                report.skipped[job.id] = ref
-                notify(job.id, "skipped", {"ref": ref})
+        status = plan_status(plan, store, only)
     finally:
         store.close()
 
-    selected = select_jobs(plan, only) if only else {j.id for j in plan.jobs}
+    done: dict[str, str] = {}
+    pending: list[JobSpec] = []
+    for row in status:
+        job_id = row["job"]
+        if row["state"] == "done":
+            done[job_id] = report.skipped[job_id] = row["ref"]
+            notify(job_id, "skipped", {"ref": row["ref"]})
+        elif row["state"] == "to run":
+            pending.append(plan.job(job_id))
+        elif row["state"] == "blocked":  # only with ``only``: an input nothing will provide
+            report.failed[job_id] = (f"its input {', '.join(row['waits_for'])} is not in the store "
+                                     "and is not trained by this run (--only)")
+            notify(job_id, "failed", {"error": report.failed[job_id]})
     base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias)
-    pending = [j for j in plan.jobs if j.id not in done and j.id in selected]
-    for job in list(pending):
-        absent = [d for d in plan.depends.get(job.id, ()) if d not in done and d not in selected]
-        if absent:
-            pending.remove(job)
-            report.failed[job.id] = (f"its input {', '.join(absent)} is not in the store and not "
-                                     "among the jobs --only selects")
-            notify(job.id, "failed", {"error": report.failed[job.id]})
     running: dict[Future[dict[str, Any]], JobSpec] = {}
     try:
         while pending or running:
