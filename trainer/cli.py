@@ -123,7 +123,8 @@ def train_plan(
                              "1 = in this process."),
     out: Path | None = typer.Option(None, "--out", help="Where curves (PNG) and the run summary go "
                                     "(default: runs/<plan name>)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars per job."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars per job; "
+                                  "--no-progress logs job events and progress on stderr instead."),
     ray_address: str | None = typer.Option(
         None, "--ray-address", help="Run the jobs as Ray tasks: a cluster's address (host:6379, ray://host:"
         "10001, auto) or 'local' for a Ray instance on this machine (--jobs CPUs). The store must be "
@@ -237,7 +238,7 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
         bars.update(tasks[job_id], **fields)
 
     if not enabled:  # a log instead: one line per job event, progress at most once a minute
-        yield _event_log(plan), lambda job_id, stats: _event_log_progress(plan, job_id, stats)
+        yield _event_log(plan)
         return
 
     def on_event(job_id: str, event: str, details: dict[str, Any]) -> None:
@@ -257,35 +258,35 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
 
 
 PROGRESS_LOG_INTERVAL_S = 60.0
-_last_logged: dict[str, float] = {}
 
 
 def _log_line(text: str) -> None:
     typer.echo(f"{time.strftime('%H:%M:%S')} {text}", err=True)
 
 
-def _event_log_progress(plan: Any, job_id: str, stats: dict[str, float]) -> None:
-    """A job's progress as a log line, at most one per job per PROGRESS_LOG_INTERVAL_S."""
-    now = time.monotonic()
-    if now - _last_logged.get(job_id, -PROGRESS_LOG_INTERVAL_S) < PROGRESS_LOG_INTERVAL_S:
-        return
-    _last_logged[job_id] = now
-    parts = [f"{job_id}: {stats.get('episodes', 0):.0f}/{plan.job(job_id).episodes} episodes"]
-    if "steps_per_s" in stats:
-        parts.append(f"{stats['steps_per_s']:,.0f} steps/s")
-    for key, label in (("mean_return", "return"), ("completion_rate", "completion")):
-        value = stats.get(key)
-        if value is not None and value == value:
-            parts.append(f"{label} {value:.3g}")
-    _log_line(", ".join(parts))
+def _event_log(plan: Any) -> tuple[Any, Any]:
+    """``--no-progress``: plan events as log lines on stderr (for runs under nohup, CI, a pipe);
+    (the event hook, the progress hook of inline jobs). A job's progress is logged at most once
+    per PROGRESS_LOG_INTERVAL_S."""
+    last_logged: dict[str, float] = {}
 
-
-def _event_log(plan: Any) -> Any:
-    """``--no-progress``: plan events as log lines on stderr (for runs under nohup, CI, a pipe)."""
+    def on_progress(job_id: str, stats: dict[str, float]) -> None:
+        now = time.monotonic()
+        if now - last_logged.get(job_id, -PROGRESS_LOG_INTERVAL_S) < PROGRESS_LOG_INTERVAL_S:
+            return
+        last_logged[job_id] = now
+        parts = [f"{job_id}: {stats.get('episodes', 0):.0f}/{plan.job(job_id).episodes} episodes"]
+        if "steps_per_s" in stats:
+            parts.append(f"{stats['steps_per_s']:,.0f} steps/s")
+        for key, label in (("mean_return", "return"), ("completion_rate", "completion")):
+            value = stats.get(key)
+            if value is not None and value == value:
+                parts.append(f"{label} {value:.3g}")
+        _log_line(", ".join(parts))
 
     def on_event(job_id: str, event: str, details: dict[str, Any]) -> None:
         if event == "progress":
-            _event_log_progress(plan, job_id, details)
+            on_progress(job_id, details)
         elif event == "started":
             _log_line(f"{job_id}: started, {details.get('episodes')} episodes")
         elif event in ("skipped", "finished"):
@@ -296,4 +297,4 @@ def _event_log(plan: Any) -> Any:
         elif event == "failed":
             _log_line(f"{job_id}: failed: {details.get('error')}")
 
-    return on_event
+    return on_event, on_progress
