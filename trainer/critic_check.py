@@ -31,9 +31,8 @@ from trainer import envs
 from trainer.envs import cooking
 from trainer.fast import FastNetwork, sample_action
 
-
-def _cell(xy: tuple[int, int]) -> int:
-    return xy[0] * cooking.HEIGHT + xy[1]
+CALIBRATION_EPISODES = {("interaction", "still"): 60, ("interaction", "random"): 120, ("task", "still"): 60}
+"""``--calibrate``'s episodes: (scenario, what the left agent does) → how many."""
 
 
 def handover_pairs(goal: str, seeds: range, left_goal: str = "tomato_lettuce"
@@ -51,8 +50,9 @@ def handover_pairs(goal: str, seeds: range, left_goal: str = "tomato_lettuce"
         layout = env.layout()
         items = list(layout["items"])
         helped = [k for k, (name, xy) in enumerate(items)
-                  if name in needs and _cell(xy) in cooking.LEFT_ONLY]
-        free = [c for c in shared if c not in {_cell(xy) for _, xy in items}]
+                  if name in needs and cooking._cell(*xy) in cooking.LEFT_ONLY]
+        taken = {cooking._cell(*xy) for _, xy in items}
+        free = [c for c in shared if c not in taken]
         if not helped or not free:
             continue
         before = env.task_observation("agent_1").copy()
@@ -139,8 +139,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--artifact-root", required=True)
     parser.add_argument("--layouts", type=int, default=100, help="interaction-scenario resets to try")
     parser.add_argument("--calibrate", action="store_true",
-                        help="also fit the critic on its policy's episodes (60 still-helper and 120 "
-                             "random-helper interaction episodes, 60 task ones) and check again")
+                        help="also fit the critic on its policy's episodes ("
+                             + ", ".join(f"{n} {scenario} with the left agent {helper}"
+                                         for (scenario, helper), n in CALIBRATION_EPISODES.items())
+                             + ") and check again")
     args = parser.parse_args(argv)
     store = PolicyStore.open(args.database_url, args.artifact_root)
     try:
@@ -151,9 +153,7 @@ def main(argv: list[str] | None = None) -> None:
     critic = FastNetwork(loaded.spec, loaded.tensors)
     out: dict[str, Any] = {"trained": handover_values(critic, goal, range(args.layouts))}
     if args.calibrate:
-        views, returns = calibration_data(critic, goal, {("interaction", "still"): 60,
-                                                          ("interaction", "random"): 120,
-                                                          ("task", "still"): 60}, seed=1)
+        views, returns = calibration_data(critic, goal, CALIBRATION_EPISODES, seed=1)
         fitted, losses = fit_critic(loaded.spec, loaded.tensors, views, returns)
         out["calibrated"] = {**handover_values(fitted, goal, range(args.layouts)),
                              "samples": len(views), "epoch_mse": [round(v, 2) for v in losses]}
