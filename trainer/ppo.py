@@ -260,7 +260,7 @@ class GridForward:
         weight = torch.cat([policy.conv.weight, value.conv.weight])
         bias = torch.cat([policy.conv.bias, value.conv.bias])
         # One activation over both networks' feature maps (they share the spec's activation):
-        # a call instead of two on strided halves, 6% of an update.
+        # one call instead of two on strided halves (docs/training.md, "Speed").
         features = policy.act(self.conv(idx, weight, bias)).reshape(len(idx), 2, -1)
         out = {}
         for i, (name, net) in enumerate((("policy", policy), ("value", value))):
