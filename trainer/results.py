@@ -39,6 +39,12 @@ COMBINATIONS: dict[tuple[str, int], tuple[tuple[str, ...], ...]] = {
 JOINT_CLAIM = "blending beats the joint learner (team reward)"
 
 
+def _report_table(target: Path, base: Path) -> str:
+    """The tables of ``target/report.md`` (its title lines dropped), links made relative to ``base``."""
+    table = (target / "report.md").read_text().split("\n", 3)[3]
+    return table.replace("](", f"]({target.relative_to(base)}/")
+
+
 @dataclass(frozen=True)
 class Finding:
     """One claim of the paper and what was measured."""
@@ -213,8 +219,6 @@ def gpl_section(store: PolicyStore, figures_dir: Path, out_dir: Path, *, episode
                                 f"{ahead} {ma:.2f} ± {ca:.2f} vs entropy {mb:.2f} ± {cb:.2f}", verdict))
     gpl_version = store.get_version(f"{env}/gpl/{combo[0]}:production")
     cost = gpl_version.metadata.get("training_cost", {})
-    table = (target / "report.md").read_text().split("\n", 3)[3]
-    rel = target.relative_to(out_dir)
     text = (heading
             + "The paper (Fig. 10) finds GPL and the joint learner ahead of entropy blending in foraging "
               "with 5 agents. GPL (`trainer/gpl.py`) was trained with at most "
@@ -223,7 +227,7 @@ def gpl_section(store: PolicyStore, figures_dir: Path, out_dir: Path, *, episode
               f"for agent_0 among {agents}; the others run their task policies. Training seeds: "
               f"{_training_seeds(store, env)}; "
               f"evaluation seeds: {len(seeds)}; {episodes} episodes per seed.\n\n"
-            + table.replace("](", f"]({rel}/")
+            + _report_table(target, out_dir)
             + "\n### Training cost\n\n"
               "From each version's metadata (wall time on this shared 2-core machine, so indicative). "
               "Blending needs one task and one interaction policy per goal and one goal-inference model "
@@ -261,12 +265,10 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
             summary = write_report(target, scenario, results)
             goal_count = len(store.get_environment(env).goals)
             found = _findings(env, agents, summary, goal_count)
-            rel = target.relative_to(out.parent)
-            table = (target / "report.md").read_text().split("\n", 3)[3]
             section = (f"### {env}, {agents} agents\n\nTraining seeds: "
                        f"{_training_seeds(store, env)}; evaluation seeds: {len(seeds)}; "
                        f"{episodes} episodes per combination per seed.\n\n"
-                       + table.replace("](", f"]({rel}/"))
+                       + _report_table(target, out.parent))
             joint_combos = tuple(c for c, ms in runnable if "joint" in ms)
             if "joint" not in methods and joint_combos and any(f.claim == JOINT_CLAIM for f in found):
                 # A joint learner serves only the combination it was trained for: compare it with
@@ -279,9 +281,8 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
                 found = [f for f in found if f.claim != JOINT_CLAIM] + [
                     Finding(f.claim, label, f.holds, f.figures, f.verdict)
                     for f in _findings(env, agents, sub_summary, goal_count) if f.claim == JOINT_CLAIM]
-                sub_table = (sub_target / "report.md").read_text().split("\n", 3)[3]
                 section += (f"\nThe joint learner on the combination it was trained for ({label}):\n\n"
-                            + sub_table.replace("](", f"]({sub_target.relative_to(out.parent)}/"))
+                            + _report_table(sub_target, out.parent))
             findings += found
             sections.append(section)
         gpl_text, gpl_findings = ("", []) if environments and GPL_SCENARIO[0] not in environments \
