@@ -228,6 +228,8 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
 
     def on_progress(job_id: str, stats: dict[str, float]) -> None:
         fields: dict[str, Any] = {"completed": stats.get("episodes", 0)}
+        if "attempt" in stats:
+            fields["state"] = f"attempt {stats['attempt']:.0f}"
         if "steps_per_s" in stats:
             fields["speed"] = f"{stats['steps_per_s']:,.0f} st/s"
         if stats.get("mean_return") == stats.get("mean_return") and "mean_return" in stats:
@@ -276,6 +278,8 @@ def _event_log(plan: Any) -> tuple[Any, Any]:
             return
         last_logged[job_id] = now
         parts = [f"{job_id}: {stats.get('episodes', 0):.0f}/{plan.job(job_id).episodes} episodes"]
+        if "attempt" in stats:
+            parts[0] += f" (attempt {stats['attempt']:.0f})"
         if "steps_per_s" in stats:
             parts.append(f"{stats['steps_per_s']:,.0f} steps/s")
         for key, label in (("mean_return", "return"), ("completion_rate", "completion")):

@@ -21,7 +21,7 @@ from trainer import curves, envs
 from trainer.fast import FastNetwork
 from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
 from trainer.joint import train_joint
-from trainer.ppo import PPOConfig, TrainResult, train
+from trainer.ppo import PPOConfig, RestartRule, TrainResult, train_with_restarts
 from trainer.views import goal_sampler, interaction_view, observation_shape, task_view
 
 Report = Callable[[str, dict[str, float]], None]
@@ -50,6 +50,8 @@ class JobSpec:
     """Goals whose task policies this job reads (their versions come in ``RunContext.inputs``)."""
     gpl: dict[str, Any] = field(default_factory=dict)
     """GPL jobs: ``trainer.gpl.GPLConfig`` overrides."""
+    restart: dict[str, Any] = field(default_factory=dict)
+    """PPO jobs: ``trainer.ppo.RestartRule`` fields; empty: one run."""
 
 
 @dataclass(frozen=True)
@@ -92,14 +94,23 @@ def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
 def _train_ppo_job(job: JobSpec, partners: dict[str, FastNetwork], spec: dict[str, Any],
                    progress: Callable[[dict[str, float]], None]) -> tuple[TrainResult, dict[str, Any]]:
     config = PPOConfig.from_dict(job.ppo)
+    rule = RestartRule.from_dict(job.restart) if job.restart else None
     extra: dict[str, Any] = {}
-    if job.kind == "task":
-        view, learner = task_view(job.env, job.goal, job.env_options)
-        extra["learner_agent"] = learner
-        result = train(view, spec, config, episodes=job.episodes, seed=job.seed, progress=progress)
-    elif job.kind == "interaction":
-        view = interaction_view(job.env, job.goal, partners[job.goal], job.env_options, job.seed)
-        result = train(view, spec, config, episodes=job.episodes, seed=job.seed, progress=progress)
+    if job.kind in ("task", "interaction"):
+        if job.kind == "task":
+            view, extra["learner_agent"] = task_view(job.env, job.goal, job.env_options)
+        else:
+            view = interaction_view(job.env, job.goal, partners[job.goal], job.env_options, job.seed)
+        result, attempts = train_with_restarts(view, spec, config, episodes=job.episodes,
+                                               seed=job.seed, rule=rule, progress=progress)
+        if rule is not None:
+            extra["restart"] = {"rule": vars(rule), "attempts": attempts}
+            extra["training_cost"] = {
+                "attempts": len(attempts),
+                "env_steps": sum(a["env_steps"] for a in attempts),
+                "wall_time_s": round(sum(a["wall_time_s"] for a in attempts), 3),
+                "episodes": sum(a["episodes"] for a in attempts),
+            }
     else:
         result, cost = train_joint(job.env, job.goal, partners, spec, config, options=job.env_options,
                                    episodes=job.episodes, seed=job.seed, progress=progress)

@@ -33,9 +33,9 @@ from trainer.jobs import JobSpec, Report, RunContext, run_job
 
 KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
 _SECTION_KEYS = {
-    "task": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
+    "task": {"goals", "episodes", "goal_episodes", "env_options", "ppo", "restart"},
     "goal_inference": {"episodes", "env_options", "fit", "goals"},
-    "interaction": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
+    "interaction": {"goals", "episodes", "goal_episodes", "env_options", "ppo", "restart"},
     "joint": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
     "gpl": {"goals", "episodes", "env_options", "gpl"},
 }
@@ -100,6 +100,23 @@ def _check_goal_episodes(section: dict[str, Any], goals: list[str], where: str) 
     unknown = sorted(set(per_goal) - set(goals))
     if unknown:
         raise PlanError(f"{where}.goal_episodes: {unknown} not among the section's goals {goals}")
+
+
+def _restart(section: dict[str, Any], where: str, episodes: int) -> dict[str, Any]:
+    """The section's ``restart`` table, checked as a ``RestartRule`` against the job's budget."""
+    from trainer.ppo import RestartRule
+
+    table = _table(section, "restart", where)
+    if not table:
+        return {}
+    try:
+        rule = RestartRule.from_dict(table)
+    except (TypeError, ValueError) as exc:
+        raise PlanError(f"{where}.restart: {exc}") from None
+    if rule.by_episode >= episodes:
+        raise PlanError(f"{where}.restart.by_episode ({rule.by_episode}) must be below the job's "
+                        f"budget of {episodes} episodes")
+    return table
 
 
 def _table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
@@ -178,9 +195,12 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             gpl = _gpl_settings(section, where) if kind == "gpl" else {}
             if kind == "gpl":  # only here: the other kinds' fingerprints stay as they were
                 payload["gpl"] = gpl
+            # Not in the fingerprint: the rule keeps a first attempt bit-identical to the run
+            # without it, so a version trained without the rule is the same job's result.
+            restart = _restart(section, where, episodes)
             fingerprint = _fingerprint(payload)
             job = JobSpec(job_id, kind, env_name, goal, seed, episodes, fingerprint, name, options, ppo,
-                          network, fit, tuple(needs), gpl)
+                          network, fit, tuple(needs), gpl, restart)
             jobs.append(job)
             depends[job_id] = tuple(task_ids[g].id for g in needs)
             return job

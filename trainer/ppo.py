@@ -405,6 +405,8 @@ class TrainResult:
     updates: list[dict[str, float]]
     env_steps: int
     wall_time_s: float
+    abandoned: bool = False
+    """True when a :class:`RestartRule` stopped this run before its budget."""
 
     def tensors(self) -> dict[str, np.ndarray]:
         """The trained weights, named as the artifact format names them."""
@@ -427,6 +429,55 @@ class TrainResult:
 ProgressCallback = Callable[[dict[str, float]], None]
 
 
+@dataclass(frozen=True)
+class RestartRule:
+    """When a run is abandoned and started over with another seed (a plan's ``restart`` table).
+
+    A run whose completion rate over the ``window`` episodes up to episode ``by_episode`` is below
+    ``min_completion`` is stopped there; attempt k (0-based) trains with seed ``seed + 1000·k``, and
+    the last of ``attempts`` always runs its whole budget. The rule only reads the episode log, so
+    an attempt it keeps is bit-identical to the same seed's run without it. This is the usual remedy
+    for PPO's seed lottery on sparse rewards (a right-room recipe that never once delivers in 10000
+    episodes, while the same recipe delivers by episode 1600 with another trajectory).
+    """
+
+    by_episode: int
+    """The episode at which the completion rate is checked."""
+    min_completion: float
+    """An attempt below this completion rate over the window is abandoned."""
+    window: int = 500
+    """How many episodes up to ``by_episode`` the rate is taken over."""
+    attempts: int = 3
+    """At most this many runs; the last one is never abandoned."""
+
+    def __post_init__(self) -> None:
+        for name in ("by_episode", "window", "attempts"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"restart.{name} must be a positive integer, got {value!r}")
+        if self.window > self.by_episode:
+            raise ValueError(f"restart.window ({self.window}) must not exceed restart.by_episode "
+                             f"({self.by_episode})")
+        rate = self.min_completion
+        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0.0 < rate <= 1.0:
+            raise ValueError(f"restart.min_completion must be a number in (0, 1], got {rate!r}")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> RestartRule:
+        """A rule from a plan's ``restart`` table; unknown keys are an error naming them."""
+        return from_table(cls, values, "restart")
+
+    def window_completion(self, completed: list[bool]) -> float | None:
+        """The completion rate the rule judges, once ``by_episode`` episodes have finished."""
+        if len(completed) < self.by_episode:
+            return None
+        return float(np.mean(completed[self.by_episode - self.window:self.by_episode]))
+
+    def seed(self, seed: int, attempt: int) -> int:
+        """The training seed of attempt ``attempt`` of a job seeded ``seed``."""
+        return seed + 1000 * attempt
+
+
 def train(
     env: LearnerEnv,
     spec: dict[str, Any],
@@ -435,8 +486,13 @@ def train(
     episodes: int,
     seed: int,
     progress: ProgressCallback | None = None,
+    abandon_below: RestartRule | None = None,
 ) -> TrainResult:
-    """Train the spec's policy and value networks with PPO for ``episodes`` episodes of ``env``."""
+    """Train the spec's policy and value networks with PPO for ``episodes`` episodes of ``env``.
+
+    With ``abandon_below``, the run stops (``abandoned=True``) at the first update after the rule's
+    ``by_episode`` when the completion rate over its window is below ``min_completion``.
+    """
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
     parsed = parse_spec(spec)
@@ -454,6 +510,7 @@ def train(
         fast = FastNetwork.from_module(parsed, module)  # views: they follow the optimiser's steps
         runner = _Runner(env, seed)
         history: list[dict[str, float]] = []
+        abandoned = False
         start = time.perf_counter()
         while len(runner.log.returns) < episodes:
             done_before = len(runner.log.returns)
@@ -474,7 +531,48 @@ def train(
             history.append(stats)
             if progress is not None:
                 progress(stats)
+            if abandon_below is not None and done_before < abandon_below.by_episode:
+                rate = abandon_below.window_completion(runner.log.completed)
+                if rate is not None and rate < abandon_below.min_completion:
+                    abandoned = True
+                    break
         wall = time.perf_counter() - start
     finally:
         torch.set_num_threads(threads)
-    return TrainResult(module.eval(), parsed.to_json(), runner.log, history, runner.env_steps, wall)
+    return TrainResult(module.eval(), parsed.to_json(), runner.log, history, runner.env_steps, wall,
+                       abandoned)
+
+
+def train_with_restarts(
+    env: LearnerEnv,
+    spec: dict[str, Any],
+    config: PPOConfig,
+    *,
+    episodes: int,
+    seed: int,
+    rule: RestartRule | None,
+    progress: ProgressCallback | None = None,
+) -> tuple[TrainResult, list[dict[str, Any]]]:
+    """:func:`train`, started over under ``rule`` (none: one run); (kept run, every attempt's record)."""
+    attempts: list[dict[str, Any]] = []
+    count = rule.attempts if rule is not None else 1
+    for attempt in range(count):
+        attempt_seed = rule.seed(seed, attempt) if rule is not None else seed
+        last = attempt == count - 1
+        report = progress
+        if rule is not None and progress is not None:
+            def report(stats: dict[str, float], attempt: int = attempt) -> None:
+                progress(stats | {"attempt": float(attempt + 1)})
+        result = train(env, spec, config, episodes=episodes, seed=attempt_seed, progress=report,
+                       abandon_below=None if last else rule)
+        record: dict[str, Any] = {
+            "attempt": attempt, "seed": attempt_seed, "episodes": len(result.episodes.returns),
+            "env_steps": result.env_steps, "wall_time_s": round(result.wall_time_s, 3),
+            "abandoned": result.abandoned,
+        }
+        if rule is not None:
+            record["window_completion"] = rule.window_completion(result.episodes.completed)
+        attempts.append(record)
+        if not result.abandoned:
+            return result, attempts
+    raise AssertionError("the last attempt is never abandoned")
