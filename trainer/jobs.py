@@ -16,8 +16,9 @@ from typing import Any
 
 from policy_store.artifacts import encode_safetensors
 from policy_store.networks import paper_spec
-from policy_store.store import PolicyStore
+from policy_store.store import LoadedPolicy, PolicyStore
 from trainer import curves, envs
+from trainer.calibration import CalibrationConfig, calibrate_critic
 from trainer.fast import FastNetwork
 from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
 from trainer.joint import train_joint
@@ -52,6 +53,8 @@ class JobSpec:
     """GPL jobs: ``trainer.gpl.GPLConfig`` overrides."""
     restart: dict[str, Any] = field(default_factory=dict)
     """PPO jobs: ``trainer.ppo.RestartRule`` fields; empty: one run."""
+    critic_calibration: dict[str, Any] | None = None
+    """Interaction jobs: ``trainer.calibration.CalibrationConfig`` fields; None: no calibration."""
 
 
 @dataclass(frozen=True)
@@ -78,12 +81,8 @@ def _spec_for(job: JobSpec) -> dict[str, Any]:
                       conv=conv, hidden=hidden)
 
 
-def _load_inputs(store: PolicyStore, ctx: RunContext) -> dict[str, FastNetwork]:
-    networks = {}
-    for goal, ref in ctx.inputs.items():
-        loaded = store.load(ref)
-        networks[goal] = FastNetwork(loaded.spec, loaded.tensors)
-    return networks
+def _load_inputs(store: PolicyStore, ctx: RunContext) -> dict[str, LoadedPolicy]:
+    return {goal: store.load(ref) for goal, ref in ctx.inputs.items()}
 
 
 def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
@@ -91,16 +90,23 @@ def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
             "curves": curves.ppo_curves(result.episodes.returns, result.episodes.completed, result.updates)}
 
 
-def _train_ppo_job(job: JobSpec, partners: dict[str, FastNetwork], spec: dict[str, Any],
+def _train_ppo_job(job: JobSpec, inputs: dict[str, LoadedPolicy], spec: dict[str, Any],
                    progress: Callable[[dict[str, float]], None]) -> tuple[TrainResult, dict[str, Any]]:
     config = PPOConfig.from_dict(job.ppo)
     rule = RestartRule.from_dict(job.restart) if job.restart else None
+    partners = {goal: FastNetwork(p.spec, p.tensors) for goal, p in inputs.items()}
     extra: dict[str, Any] = {}
     if job.kind in ("task", "interaction"):
         if job.kind == "task":
             view, extra["learner_agent"] = task_view(job.env, job.goal, job.env_options)
         else:
-            view = interaction_view(job.env, job.goal, partners[job.goal], job.env_options, job.seed)
+            partner = partners[job.goal]
+            if job.critic_calibration is not None:
+                loaded = inputs[job.goal]
+                partner, extra["critic_calibration"] = calibrate_critic(
+                    job.env, job.goal, loaded.spec, loaded.tensors, job.env_options,
+                    CalibrationConfig.from_dict(job.critic_calibration), job.seed)
+            view = interaction_view(job.env, job.goal, partner, job.env_options, job.seed)
         result, attempts = train_with_restarts(view, spec, config, episodes=job.episodes,
                                                seed=job.seed, rule=rule, progress=progress)
         if rule is not None:
@@ -181,15 +187,16 @@ def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
     store = PolicyStore.open(ctx.database_url, ctx.artifact_root)
     try:
         inputs = _load_inputs(store, ctx)
+        networks = {goal: FastNetwork(p.spec, p.tensors) for goal, p in inputs.items()}
 
         def progress(stats: dict[str, float]) -> None:
             report(job.id, stats)
 
         if job.kind == "gpl":
-            spec, tensors, meta = _train_gpl_job(job, inputs, progress)
+            spec, tensors, meta = _train_gpl_job(job, networks, progress)
         elif job.kind == "goal_inference":
             spec = _spec_for(job)
-            tensors, meta = _train_gi_job(job, inputs, spec, report)
+            tensors, meta = _train_gi_job(job, networks, spec, report)
         else:
             spec = _spec_for(job)
             result, meta = _train_ppo_job(job, inputs, spec, progress)

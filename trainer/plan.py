@@ -35,7 +35,8 @@ KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
 _SECTION_KEYS = {
     "task": {"goals", "episodes", "goal_episodes", "env_options", "ppo", "restart"},
     "goal_inference": {"episodes", "env_options", "fit", "goals"},
-    "interaction": {"goals", "episodes", "goal_episodes", "env_options", "ppo", "restart"},
+    "interaction": {"goals", "episodes", "goal_episodes", "env_options", "ppo", "restart",
+                    "critic_calibration"},
     "joint": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
     "gpl": {"goals", "episodes", "env_options", "gpl"},
 }
@@ -119,6 +120,20 @@ def _restart(section: dict[str, Any], where: str, episodes: int) -> dict[str, An
     return table
 
 
+def _calibration(section: dict[str, Any], where: str) -> dict[str, Any] | None:
+    """The section's ``critic_calibration`` table (``{}``: the defaults), None when absent."""
+    from trainer.calibration import CalibrationConfig
+
+    if "critic_calibration" not in section:
+        return None
+    table = _table(section, "critic_calibration", where)
+    try:
+        CalibrationConfig.from_dict(table)
+    except (TypeError, ValueError) as exc:
+        raise PlanError(f"{where}.critic_calibration: {exc}") from None
+    return table
+
+
 def _table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
     value = raw.get(key, {})
     if not isinstance(value, dict):
@@ -195,12 +210,15 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             gpl = _gpl_settings(section, where) if kind == "gpl" else {}
             if kind == "gpl":  # only here: the other kinds' fingerprints stay as they were
                 payload["gpl"] = gpl
+            calibration = _calibration(section, where) if kind == "interaction" else None
+            if calibration is not None:  # likewise: only plans that calibrate get a new fingerprint
+                payload["critic_calibration"] = calibration
             # Not in the fingerprint: the rule keeps a first attempt bit-identical to the run
             # without it, so a version trained without the rule is the same job's result.
             restart = _restart(section, where, episodes)
             fingerprint = _fingerprint(payload)
             job = JobSpec(job_id, kind, env_name, goal, seed, episodes, fingerprint, name, options, ppo,
-                          network, fit, tuple(needs), gpl, restart)
+                          network, fit, tuple(needs), gpl, restart, calibration)
             jobs.append(job)
             depends[job_id] = tuple(task_ids[g].id for g in needs)
             return job

@@ -31,24 +31,3 @@ def test_values_are_the_critics_on_those_pairs() -> None:
     assert out["layouts"] == len(pairs)
     assert out["mean_impact_of_handover"] == pytest.approx(float(np.mean(gaps)), abs=1e-9)
     assert out["share_valued_higher_after"] == pytest.approx(float(np.mean(np.array(gaps) > 0)))
-
-
-def test_calibration_fits_the_critic_to_its_policys_returns_and_leaves_the_policy() -> None:
-    from trainer.critic_check import calibration_data, fit_critic
-
-    spec = parse_spec(paper_spec("task", (27, 9, 7), action_count=5, conv=True))
-    tensors = init_tensors(spec, 4)
-    policy = FastNetwork(spec, tensors)
-    views, returns = calibration_data(policy, "bread_carrot", {("interaction", "random"): 2,
-                                                               ("task", "still"): 1}, seed=0)
-    assert views.shape == (len(returns), 27, 9, 7) and len(returns) == 3 * 400  # nobody delivers
-    again = calibration_data(policy, "bread_carrot", {("interaction", "random"): 2,
-                                                      ("task", "still"): 1}, seed=0)
-    assert np.array_equal(again[1], returns)  # seeded
-    fitted, losses = fit_critic(spec, tensors, views, returns, epochs=3)
-    assert losses[-1] < losses[0]
-    before = np.mean((np.array([policy.value(v) for v in views[::40]]) - returns[::40]) ** 2)
-    after = np.mean((np.array([fitted.value(v) for v in views[::40]]) - returns[::40]) ** 2)
-    assert after < 0.8 * before, (before, after)
-    assert np.array_equal(fitted.logits(views[0]), policy.logits(views[0]))  # the policy is untouched
-    assert all(np.array_equal(tensors[k], init_tensors(spec, 4)[k]) for k in tensors)  # and the input
