@@ -178,14 +178,40 @@ def _train_gpl_job(job: JobSpec, partners: dict[str, FastNetwork],
     return result.spec, result.tensors(), meta
 
 
+def find_existing(store: Any, job: JobSpec) -> str | None:
+    """The ref of a version this job already produced (same plan, job and fingerprint), if any."""
+    kind = job.kind
+    goal = None if kind == "goal_inference" else job.goal
+    token: str | None = None
+    while True:
+        page = store.list_versions(env=job.env, kind=kind, goal=goal, limit=200, page_token=token)
+        for version in page.items:
+            plan = version.metadata.get("plan", {})
+            if plan.get("fingerprint") == job.fingerprint and plan.get("name") == job.plan \
+                    and not version.deprecated:
+                return str(version.ref)
+        token = page.next_token
+        if token is None:
+            return None
+
+
 def _safe_name(job_id: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", job_id)
 
 
 def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
-    """Train ``job``, register it, draw its curves; returns ``{"ref", "summary", "png"}``."""
+    """Train ``job``, register it, draw its curves; returns ``{"ref", "summary", "png"}``.
+
+    The store is asked again first: when another run (another process, machine or Ray task on
+    the same store) registered this job since the plan was read, its version is returned with
+    ``"reused": True`` and nothing is trained.
+    """
     store = PolicyStore.open(ctx.database_url, ctx.artifact_root)
     try:
+        existing = find_existing(store, job)
+        if existing is not None:
+            summary = store.get_version(existing).metadata.get("summary", {})
+            return {"ref": existing, "summary": summary, "png": None, "reused": True}
         inputs = _load_inputs(store, ctx)
         networks = {goal: FastNetwork(p.spec, p.tensors) for goal, p in inputs.items()}
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
-from trainer.jobs import JobSpec, Report, RunContext, run_job
+from trainer.jobs import JobSpec, Report, RunContext, find_existing, run_job
 
 KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
 _SECTION_KEYS = {
@@ -426,23 +426,6 @@ def code_revision() -> str:
     return sha + ("-dirty" if dirty else "")
 
 
-def find_existing(store: Any, job: JobSpec) -> str | None:
-    """The ref of a version this job already produced (same plan, job and fingerprint), if any."""
-    kind = job.kind
-    goal = None if kind == "goal_inference" else job.goal
-    token: str | None = None
-    while True:
-        page = store.list_versions(env=job.env, kind=kind, goal=goal, limit=200, page_token=token)
-        for version in page.items:
-            plan = version.metadata.get("plan", {})
-            if plan.get("fingerprint") == job.fingerprint and plan.get("name") == job.plan \
-                    and not version.deprecated:
-                return str(version.ref)
-        token = page.next_token
-        if token is None:
-            return None
-
-
 def register_environment(store: Any, env_name: str, actor: str) -> None:
     """Declare the environment with its default interface, unless it is already declared."""
     from policy_store.errors import NotFoundError
@@ -556,6 +539,10 @@ def run_plan(
                     notify(job.id, "failed", {"error": report.failed[job.id]})
                     continue
                 done[job.id] = outcome["ref"]
+                if outcome.get("reused"):  # another run registered it after this one started
+                    report.skipped[job.id] = outcome["ref"]
+                    notify(job.id, "skipped", {"ref": outcome["ref"]})
+                    continue
                 report.trained[job.id] = outcome["ref"]
                 report.summaries[job.id] = outcome["summary"]
                 notify(job.id, "finished", outcome)

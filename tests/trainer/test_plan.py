@@ -274,3 +274,27 @@ def test_dry_run_says_what_is_done_what_would_run_and_what_waits(tmp_path: Path)
     assert out.stdout.splitlines()[-1] == "1 done, 1 to run, 1 blocked, 2 not selected"
     assert len(store.list_versions(limit=10).items) == 1  # nothing trained
     store.close()
+
+
+def test_a_job_another_run_registered_meanwhile_is_reused_not_trained_again(tmp_path: Path) -> None:
+    from trainer.jobs import run_job
+
+    class Racing(InlineExecutor):
+        """Another run on the same store registers task/a0 just before this run's job starts."""
+
+        def submit(self, job: Any, ctx: Any) -> Any:
+            if job.id == "task/a0/seed0":
+                self.raced = run_job(job, ctx, lambda job_id, stats: None)["ref"]
+            return super().submit(job, ctx)
+
+    url = f"sqlite:///{tmp_path}/s.sqlite"
+    _store(url, tmp_path).close()
+    executor = Racing()
+    report = run_plan(load_plan(TINY), database_url=url, artifact_root=str(tmp_path / "artifacts"),
+                      executor=executor, out_dir=tmp_path / "run", only=["task/a0/*"])
+    assert report.ok and report.skipped == {"task/a0/seed0": executor.raced} and not report.trained
+    store = _store(url, tmp_path)
+    try:
+        assert [v.ref for v in store.list_versions(kind="task", limit=10).items] == [executor.raced]
+    finally:
+        store.close()
