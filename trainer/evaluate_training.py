@@ -10,7 +10,8 @@ plan's versions from the store — the same ones a rerun of the plan would skip 
   interaction policy for the partner's goal, against the same episodes (same seeds, same partner
   draws) with ``agent_0`` standing still — "the partner alone" — and acting uniformly at random
   — "a random helper", the floor a learnt helper should clear;
-- **cost**: each job's wall time and env steps from its version's metadata.
+- **cost**: each job's wall time and env steps from its version's metadata, abandoned restart
+  attempts and the critic calibration included.
 
 Run: ``python -m trainer.evaluate_training PLAN --database-url URL --artifact-root DIR --out JSON``.
 """
@@ -103,10 +104,22 @@ def evaluate_interaction(store: PolicyStore, job: JobSpec, ref: str, task_ref: s
 
 
 def _cost(version: Any) -> dict[str, Any]:
-    summary = version.metadata.get("summary", {})
-    return {"wall_time_s": summary.get("wall_time_s"), "env_steps": summary.get("env_steps"),
+    """What the job cost: its wall time and env steps, with every restart attempt
+    (``trainer.ppo.RestartRule``) and the critic calibration (``trainer.calibration``) counted."""
+    meta = version.metadata
+    summary = meta.get("summary", {})
+    cost = {"wall_time_s": summary.get("wall_time_s"), "env_steps": summary.get("env_steps"),
             "train_final_mean_return": summary.get("final_mean_return"),
             "train_final_completion_rate": summary.get("final_completion_rate")}
+    if "restart" in meta:
+        total = meta.get("training_cost", {})
+        cost |= {"attempts": total.get("attempts"), "wall_time_s": total.get("wall_time_s"),
+                 "env_steps": total.get("env_steps"), "kept_attempt_wall_time_s": summary.get("wall_time_s")}
+    calibration = meta.get("critic_calibration")
+    if calibration and isinstance(cost["wall_time_s"], int | float):
+        cost["critic_calibration_s"] = calibration.get("wall_time_s", 0.0)
+        cost["wall_time_s"] = round(cost["wall_time_s"] + cost["critic_calibration_s"], 3)
+    return cost
 
 
 def _mean(values: list[float]) -> float | None:

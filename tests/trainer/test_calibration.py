@@ -72,6 +72,10 @@ def test_calibrate_critic_reports_what_it_did() -> None:
     assert set(done["partner_completion"]) == {"still", "random"}
     assert done["mse_after"] < done["mse_before"]
     assert len(done["epoch_mse"]) == 5 and done["config"]["epochs"] == 5
+    view = np.zeros((4, 10, 10), dtype=np.float32)
+    original = FastNetwork(spec, tensors)
+    assert np.array_equal(fitted.logits(view), original.logits(view))
+    assert fitted.value(view) != original.value(view)
 
 
 @pytest.mark.parametrize(("values", "message"), [

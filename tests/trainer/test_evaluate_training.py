@@ -43,3 +43,22 @@ def test_the_tiny_plans_policies_are_evaluated_reproducibly(tmp_path: Path) -> N
     main([str(TINY), "--database-url", url, "--artifact-root", artifacts, "--episodes", "4",
           "--out", str(out)])
     assert json.loads(out.read_text())["aggregate"] == figures["aggregate"]
+
+
+def test_a_jobs_cost_counts_its_abandoned_attempts_and_its_critic_calibration() -> None:
+    from types import SimpleNamespace
+
+    from trainer.evaluate_training import _cost
+
+    summary = {"wall_time_s": 100.0, "env_steps": 1000, "final_mean_return": 1.0,
+               "final_completion_rate": 0.9}
+    plain = _cost(SimpleNamespace(metadata={"summary": summary}))
+    assert plain["wall_time_s"] == 100.0 and plain["env_steps"] == 1000 and "attempts" not in plain
+    restarted = _cost(SimpleNamespace(metadata={
+        "summary": summary, "restart": {"attempts": [{}, {}]},
+        "training_cost": {"attempts": 2, "wall_time_s": 160.0, "env_steps": 1600}}))
+    assert restarted == plain | {"attempts": 2, "wall_time_s": 160.0, "env_steps": 1600,
+                                      "kept_attempt_wall_time_s": 100.0}
+    calibrated = _cost(SimpleNamespace(metadata={"summary": summary,
+                                                 "critic_calibration": {"wall_time_s": 21.5}}))
+    assert calibrated["wall_time_s"] == 121.5 and calibrated["critic_calibration_s"] == 21.5

@@ -48,7 +48,7 @@ RULE = RestartRule(by_episode=100, min_completion=0.2, window=50, attempts=3)
 
 
 def test_rule_settings_are_checked_by_name() -> None:
-    with pytest.raises(ValueError, match="restart.by_episode must be a positive integer"):
+    with pytest.raises(ValueError, match=r"restart\.by_episode must be a positive integer"):
         RestartRule(by_episode=0, min_completion=0.1)
     with pytest.raises(ValueError, match=r"restart.window \(600\) must not exceed"):
         RestartRule(by_episode=500, min_completion=0.1, window=600)
