@@ -229,7 +229,8 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
     def on_progress(job_id: str, stats: dict[str, float]) -> None:
         fields: dict[str, Any] = {"completed": stats.get("episodes", 0)}
         if "attempt" in stats:
-            fields["state"] = f"attempt {stats['attempt']:.0f}"
+            status = "abandoned" if stats.get("abandoned") else "running"
+            fields["state"] = f"attempt {stats['attempt']:.0f} {status}"
         if "steps_per_s" in stats:
             fields["speed"] = f"{stats['steps_per_s']:,.0f} st/s"
         if stats.get("mean_return") == stats.get("mean_return") and "mean_return" in stats:
@@ -273,6 +274,11 @@ def _event_log(plan: Any) -> tuple[Any, Any]:
     last_logged: dict[str, float] = {}
 
     def on_progress(job_id: str, stats: dict[str, float]) -> None:
+        if stats.get("abandoned"):  # always logged: a restart is an event, not a progress tick
+            _log_line(f"{job_id}: attempt {stats['attempt']:.0f} abandoned after "
+                      f"{stats['episodes']:.0f} episodes (completion {stats['window_completion']:.3g} "
+                      "in the restart rule's window)")
+            return
         now = time.monotonic()
         if now - last_logged.get(job_id, -PROGRESS_LOG_INTERVAL_S) < PROGRESS_LOG_INTERVAL_S:
             return

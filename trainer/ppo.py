@@ -575,4 +575,7 @@ def train_with_restarts(
         attempts.append(record)
         if not result.abandoned:
             return result, attempts
+        if progress is not None:
+            progress({"episodes": float(record["episodes"]), "attempt": float(attempt + 1),
+                      "abandoned": 1.0, "window_completion": float(record["window_completion"])})
     raise AssertionError("the last attempt is never abandoned")

@@ -137,3 +137,21 @@ def test_the_rule_leaves_fingerprints_alone_and_its_attempts_reach_the_metadata(
     assert cost["attempts"] == 2
     assert cost["env_steps"] == attempts[0]["env_steps"] + attempts[1]["env_steps"]
     assert version.metadata["plan"]["fingerprint"] == task.fingerprint
+
+
+def test_an_abandoned_attempt_is_reported_and_always_logged(capsys: pytest.CaptureFixture[str]) -> None:
+    from trainer.cli import _event_log
+
+    seen: list[dict[str, float]] = []
+    train_with_restarts(Coin(unlucky={0}), SPEC, SMALL, episodes=150, seed=0, rule=RULE,
+                        progress=seen.append)
+    ends = [s for s in seen if s.get("abandoned")]
+    assert len(ends) == 1 and ends[0]["attempt"] == 1 and ends[0]["window_completion"] == 0.0
+    assert {s["attempt"] for s in seen} == {1.0, 2.0}
+    on_event, _ = _event_log(load_plan(TINY))
+    on_event("task/a0/seed0", "progress", {"episodes": 5.0, "attempt": 1.0})  # logged: the first
+    on_event("task/a0/seed0", "progress", {"episodes": 6.0, "attempt": 1.0})  # throttled
+    on_event("task/a0/seed0", "progress", ends[0])  # logged although within the minute
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2 and "(attempt 1)" in lines[0]
+    assert "attempt 1 abandoned after" in lines[1] and "completion 0 in the restart rule's window" in lines[1]
