@@ -136,6 +136,11 @@ def train_plan(
     dry_run: bool = typer.Option(
         False, "--dry-run", help="Only say which jobs are in the store, which would run and which "
         "wait for an input that nothing provides; train nothing."),
+    checkpoint_dir: Path | None = typer.Option(
+        None, "--checkpoint-dir", help="Where task and interaction jobs save their state, so that a "
+        "job stopped mid-way resumes from its last save (default: <out>/checkpoints)."),
+    checkpoint_every: float = typer.Option(
+        300.0, "--checkpoint-every", help="Seconds between a job's saves; 0 turns checkpoints off."),
 ) -> None:
     """Train a plan's policies into the store; jobs already there (same plan and seed) are skipped."""
     from policy_store.config import StoreSettings
@@ -163,6 +168,10 @@ def train_plan(
             _print_status(parsed, url, artifact_root, only)
             return
         out_dir = out or Path("runs") / parsed.name
+        if checkpoint_every < 0:
+            raise ValueError("--checkpoint-every must be 0 (off) or a number of seconds, "
+                             f"got {checkpoint_every}")
+        checkpoints = None if checkpoint_every == 0 else (checkpoint_dir or out_dir / "checkpoints")
         workers = jobs or default_workers()
         with _plan_progress(parsed, enabled=progress) as (on_event, report_inline):
             executor: Any
@@ -180,7 +189,8 @@ def train_plan(
             try:
                 report = run_plan(parsed, database_url=url, artifact_root=artifact_root,
                                   executor=executor, out_dir=out_dir, on_event=on_event,
-                                  only=only)
+                                  only=only, checkpoint_dir=checkpoints,
+                                  checkpoint_every_s=checkpoint_every)
             except StoreError as exc:
                 raise ValueError(str(exc)) from None
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -36,6 +36,10 @@ def _im2col_index(channels: int, height: int, width: int, kernel: int) -> np.nda
     return (rows + cols).astype(np.intp)
 
 
+def _relu(v: np.ndarray) -> np.ndarray:
+    return np.maximum(v, 0.0)
+
+
 @dataclass
 class _FastSubnet:
     spec: SubnetSpec
@@ -55,7 +59,7 @@ class FastNetwork:
         if missing:
             raise ValueError(f"tensors missing for the spec: {sorted(missing)}")
         self.spec = spec
-        self._act = np.tanh if spec.activation == "tanh" else (lambda v: np.maximum(v, 0.0))
+        self._act = np.tanh if spec.activation == "tanh" else _relu
         self._nets: dict[str, _FastSubnet] = {}
         for name, net in spec.networks.items():
             def t(key: str, name: str = name) -> np.ndarray:

@@ -22,7 +22,7 @@ from trainer.calibration import CalibrationConfig, calibrate_critic
 from trainer.fast import FastNetwork
 from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
 from trainer.joint import train_joint
-from trainer.ppo import PPOConfig, RestartRule, TrainResult, train_with_restarts
+from trainer.ppo import Checkpoint, PPOConfig, RestartRule, TrainResult, train_with_restarts
 from trainer.views import goal_sampler, interaction_view, observation_shape, task_view
 
 Report = Callable[[str, dict[str, float]], None]
@@ -69,6 +69,10 @@ class RunContext:
     alias: str | None
     inputs: dict[str, str] = field(default_factory=dict)
     """Goal → exact task-policy ref (``env/task/goal@N``) of every goal the job needs."""
+    checkpoint_dir: str | None = None
+    """Where task and interaction jobs save their state (``trainer.ppo.Checkpoint``); None: never."""
+    checkpoint_every_s: float = 300.0
+    """Seconds between a job's saves."""
 
 
 def _spec_for(job: JobSpec) -> dict[str, Any]:
@@ -90,8 +94,17 @@ def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
             "curves": curves.ppo_curves(result.episodes.returns, result.episodes.completed, result.updates)}
 
 
+def _checkpoint(job: JobSpec, ctx: RunContext) -> Checkpoint | None:
+    """The job's checkpoint file, named by its id and fingerprint (a changed job starts afresh)."""
+    if ctx.checkpoint_dir is None:
+        return None
+    path = Path(ctx.checkpoint_dir) / f"{_safe_name(job.id)}-{job.fingerprint}.ckpt"
+    return Checkpoint(path, ctx.checkpoint_every_s, tag=job.fingerprint)
+
+
 def _train_ppo_job(job: JobSpec, inputs: dict[str, LoadedPolicy], spec: dict[str, Any],
-                   progress: Callable[[dict[str, float]], None]) -> tuple[TrainResult, dict[str, Any]]:
+                   progress: Callable[[dict[str, float]], None],
+                   checkpoint: Checkpoint | None = None) -> tuple[TrainResult, dict[str, Any]]:
     config = PPOConfig.from_dict(job.ppo)
     rule = RestartRule.from_dict(job.restart) if job.restart else None
     partners = {goal: FastNetwork(p.spec, p.tensors) for goal, p in inputs.items()}
@@ -108,7 +121,8 @@ def _train_ppo_job(job: JobSpec, inputs: dict[str, LoadedPolicy], spec: dict[str
                     CalibrationConfig.from_dict(job.critic_calibration), job.seed)
             view = interaction_view(job.env, job.goal, partner, job.env_options, job.seed)
         result, attempts = train_with_restarts(view, spec, config, episodes=job.episodes,
-                                               seed=job.seed, rule=rule, progress=progress)
+                                               seed=job.seed, rule=rule, progress=progress,
+                                               checkpoint=checkpoint)
         if rule is not None:
             extra["restart"] = {"rule": vars(rule), "attempts": attempts}
             extra["training_cost"] = {
@@ -225,7 +239,7 @@ def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
             tensors, meta = _train_gi_job(job, networks, spec, report)
         else:
             spec = _spec_for(job)
-            result, meta = _train_ppo_job(job, inputs, spec, progress)
+            result, meta = _train_ppo_job(job, inputs, spec, progress, _checkpoint(job, ctx))
             meta |= _ppo_metadata(result)
             tensors = result.tensors()
         meta |= {

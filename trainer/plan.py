@@ -478,12 +478,17 @@ def run_plan(
     actor: str = "trainer",
     on_event: ProgressHook | None = None,
     only: Sequence[str] | None = None,
+    checkpoint_dir: str | Path | None = None,
+    checkpoint_every_s: float = 300.0,
 ) -> PlanReport:
     """Run every job of ``plan`` whose result is not in the store yet, inputs before their users.
 
     With ``only`` (globs on job ids, :func:`select_jobs`), just the matching jobs run: a long plan
     split over machines or sessions. Their inputs must be in the store or selected too; a job
     whose input is neither fails with that said, and nothing else is trained for it.
+
+    With ``checkpoint_dir``, task and interaction jobs save their state there every
+    ``checkpoint_every_s`` seconds, and a job stopped mid-way resumes from its last save.
     """
     from policy_store.store import PolicyStore
 
@@ -509,7 +514,9 @@ def run_plan(
             report.failed[job_id] = (f"its input {', '.join(row['waits_for'])} is not in the store "
                                      "and is not trained by this run (--only)")
             notify(job_id, "failed", {"error": report.failed[job_id]})
-    base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias)
+    base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias,
+                      checkpoint_dir=None if checkpoint_dir is None else str(checkpoint_dir),
+                      checkpoint_every_s=checkpoint_every_s)
     running: dict[Future[dict[str, Any]], JobSpec] = {}
     try:
         while pending or running:

@@ -24,9 +24,11 @@ Choices where the paper is silent or ambiguous (also in ``docs/training.md``):
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
@@ -430,6 +432,43 @@ ProgressCallback = Callable[[dict[str, float]], None]
 
 
 @dataclass(frozen=True)
+class Checkpoint:
+    """Where a run saves its whole state every ``every_s`` seconds, so that a killed run (a
+    machine stopped, a session over) resumes from its last save instead of from scratch.
+
+    The state is the networks, Adam's moments, the torch generator, and the learner's env with
+    every generator in it (pickled: the env is plain Python and numpy), taken between updates;
+    resuming gives the same weights, bit for bit, as the run that was never stopped. A file is
+    trusted local scratch written by this trainer (pickle runs code when loaded): never load
+    one from elsewhere. It is removed once its run ends.
+    """
+
+    path: Path
+    every_s: float = 300.0
+    """Seconds between saves (the first after ``every_s``)."""
+    tag: str = ""
+    """What the file belongs to (a job's fingerprint): a file with another tag is ignored."""
+
+    def load(self) -> dict[str, Any] | None:
+        """The saved state, if there is one for this tag."""
+        if not self.path.exists():
+            return None
+        state = torch.load(self.path, weights_only=False)
+        return state if state.get("tag") == self.tag else None
+
+    def save(self, state: dict[str, Any]) -> None:
+        """Write ``state`` atomically (a crash mid-write leaves the previous save)."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        torch.save({**state, "tag": self.tag}, tmp)
+        os.replace(tmp, self.path)
+
+    def remove(self) -> None:
+        """The run ended: its saves are no longer needed."""
+        self.path.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
 class RestartRule:
     """When a run is abandoned and started over with another seed (a plan's ``restart`` table).
 
@@ -487,11 +526,15 @@ def train(
     seed: int,
     progress: ProgressCallback | None = None,
     abandon_below: RestartRule | None = None,
+    checkpoint: Checkpoint | None = None,
+    checkpoint_extra: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Train the spec's policy and value networks with PPO for ``episodes`` episodes of ``env``.
 
     With ``abandon_below``, the run stops (``abandoned=True``) at the first update after the rule's
-    ``by_episode`` when the completion rate over its window is below ``min_completion``.
+    ``by_episode`` when the completion rate over its window is below ``min_completion``. With
+    ``checkpoint``, the run resumes from its saved state when there is one (for the same seed) and
+    saves between updates (with ``checkpoint_extra`` beside it); the file goes when the run ends.
     """
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
@@ -512,6 +555,18 @@ def train(
         history: list[dict[str, float]] = []
         abandoned = False
         start = time.perf_counter()
+        saved = checkpoint.load() if checkpoint is not None else None
+        if saved is not None and saved.get("seed") == seed:
+            module.load_state_dict(saved["module"])
+            optimizer.load_state_dict(saved["optimizer"])
+            generator.set_state(saved["generator"])
+            runner, history = saved["runner"], saved["history"]
+            # The saved env's state goes into the caller's env object, so that whatever the
+            # caller does with it next (a restart's next attempt) sees the state it would have.
+            vars(env).update(vars(runner.env))
+            runner.env = env
+            start -= saved["wall_time_s"]
+        last_save = time.perf_counter()
         while len(runner.log.returns) < episodes:
             done_before = len(runner.log.returns)
             rollout = runner.collect(fast, config, episodes - done_before)
@@ -536,7 +591,16 @@ def train(
                 if rate is not None and rate < abandon_below.min_completion:
                     abandoned = True
                     break
+            if checkpoint is not None and time.perf_counter() - last_save >= checkpoint.every_s \
+                    and len(runner.log.returns) < episodes:
+                checkpoint.save({"seed": seed, "module": module.state_dict(),
+                                 "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+                                 "runner": runner, "history": history,
+                                 "wall_time_s": time.perf_counter() - start, **(checkpoint_extra or {})})
+                last_save = time.perf_counter()
         wall = time.perf_counter() - start
+        if checkpoint is not None:
+            checkpoint.remove()
     finally:
         torch.set_num_threads(threads)
     return TrainResult(module.eval(), parsed.to_json(), runner.log, history, runner.env_steps, wall,
@@ -552,11 +616,15 @@ def train_with_restarts(
     seed: int,
     rule: RestartRule | None,
     progress: ProgressCallback | None = None,
+    checkpoint: Checkpoint | None = None,
 ) -> tuple[TrainResult, list[dict[str, Any]]]:
-    """:func:`train`, started over under ``rule`` (none: one run); (kept run, every attempt's record)."""
-    attempts: list[dict[str, Any]] = []
+    """:func:`train`, started over under ``rule`` (none: one run); (kept run, every attempt's record).
+    With ``checkpoint``, a stopped job resumes in the attempt it was in."""
+    saved = checkpoint.load() if checkpoint is not None else None
+    first = int(saved.get("attempt", 0)) if saved is not None else 0
+    attempts: list[dict[str, Any]] = list(saved.get("attempts", [])) if saved is not None else []
     count = rule.attempts if rule is not None else 1
-    for attempt in range(count):
+    for attempt in range(min(first, count - 1), count):
         attempt_seed = rule.seed(seed, attempt) if rule is not None else seed
         last = attempt == count - 1
         report = progress
@@ -564,7 +632,8 @@ def train_with_restarts(
             def report(stats: dict[str, float], attempt: int = attempt) -> None:
                 progress(stats | {"attempt": float(attempt + 1)})
         result = train(env, spec, config, episodes=episodes, seed=attempt_seed, progress=report,
-                       abandon_below=None if last else rule)
+                       abandon_below=None if last else rule, checkpoint=checkpoint,
+                       checkpoint_extra={"attempt": attempt, "attempts": list(attempts)})
         record: dict[str, Any] = {
             "attempt": attempt, "seed": attempt_seed, "episodes": len(result.episodes.returns),
             "env_steps": result.env_steps, "wall_time_s": round(result.wall_time_s, 3),

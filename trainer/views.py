@@ -10,6 +10,7 @@ drawn each episode, from the learner's seeded generator, among the goals its age
 from __future__ import annotations
 
 from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,24 +40,34 @@ def learner_agent(env_name: str, goal: str) -> str:
 ResetOptions = Callable[[np.random.Generator], dict[str, Any]]
 
 
+@dataclass(frozen=True)
+class GoalDraw:
+    """Reset options drawing every agent's goal: its fixed one, or one of its ``choices``.
+    A class rather than a closure so that a learner's env pickles (training checkpoints)."""
+
+    agents: tuple[str, ...]
+    choices: tuple[tuple[str, ...], ...]
+    fixed: tuple[tuple[str, str], ...]
+
+    def __call__(self, rng: np.random.Generator) -> dict[str, Any]:
+        fixed = dict(self.fixed)
+        goals = [fixed.get(a) or c[int(rng.integers(len(c)))]
+                 for a, c in zip(self.agents, self.choices, strict=True)]
+        return {"goals": goals}
+
+
 def goal_sampler(fixed: Mapping[str, str],
                  among: Collection[str] | None = None) -> Callable[[Any], ResetOptions]:
     """Reset options giving every agent its fixed goal, or one drawn among those it can pursue
     (and, with ``among``, only those in it: the goals that have a trained task policy)."""
 
     def bind(env: Any) -> ResetOptions:
-        choices = [tuple(g for g in goals_for(env, a) if among is None or g in among)
-                   for a in env.possible_agents]
+        choices = tuple(tuple(g for g in goals_for(env, a) if among is None or g in among)
+                        for a in env.possible_agents)
         for agent, c in zip(env.possible_agents, choices, strict=True):
             if not c and agent not in fixed:
                 raise ValueError(f"{agent} can pursue none of the goals {sorted(among or ())}")
-
-        def draw(rng: np.random.Generator) -> dict[str, Any]:
-            goals = [fixed.get(a) or c[int(rng.integers(len(c)))]
-                     for a, c in zip(env.possible_agents, choices, strict=True)]
-            return {"goals": goals}
-
-        return draw
+        return GoalDraw(tuple(env.possible_agents), choices, tuple(sorted(fixed.items())))
 
     return bind
 
