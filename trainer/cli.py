@@ -137,8 +137,8 @@ def train_plan(
         False, "--dry-run", help="Only say which jobs are in the store, which would run and which "
         "wait for an input that nothing provides; train nothing."),
     checkpoint_dir: Path | None = typer.Option(
-        None, "--checkpoint-dir", help="Where task and interaction jobs save their state, so that a "
-        "job stopped mid-way resumes from its last save (default: <out>/checkpoints)."),
+        None, "--checkpoint-dir", help="Where PPO jobs (task, interaction, joint) save their state, so "
+        "that a job stopped mid-way resumes from its last save (default: <out>/checkpoints)."),
     checkpoint_every: float = typer.Option(
         300.0, "--checkpoint-every", help="Seconds between a job's saves; 0 turns checkpoints off."),
 ) -> None:

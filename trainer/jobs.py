@@ -70,7 +70,8 @@ class RunContext:
     inputs: dict[str, str] = field(default_factory=dict)
     """Goal → exact task-policy ref (``env/task/goal@N``) of every goal the job needs."""
     checkpoint_dir: str | None = None
-    """Where task and interaction jobs save their state (``trainer.ppo.Checkpoint``); None: never."""
+    """Where PPO jobs (task, interaction, joint) save their state (``trainer.ppo.Checkpoint``);
+    None: never."""
     checkpoint_every_s: float = 300.0
     """Seconds between a job's saves."""
 
@@ -133,7 +134,8 @@ def _train_ppo_job(job: JobSpec, inputs: dict[str, LoadedPolicy], spec: dict[str
             }
     else:
         result, cost = train_joint(job.env, job.goal, partners, spec, config, options=job.env_options,
-                                   episodes=job.episodes, seed=job.seed, progress=progress)
+                                   episodes=job.episodes, seed=job.seed, progress=progress,
+                                   checkpoint=checkpoint)
         extra["training_cost"] = cost
     extra["hyperparameters"] = config.as_dict()
     return result, extra

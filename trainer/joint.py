@@ -18,7 +18,7 @@ import numpy as np
 from policy_store.entities import JOINT_GOAL_SEPARATOR
 from trainer import envs
 from trainer.fast import FastNetwork, PolicyActor
-from trainer.ppo import PPOConfig, ProgressCallback, TrainResult, train
+from trainer.ppo import Checkpoint, PPOConfig, ProgressCallback, TrainResult, train
 from trainer.single_agent import Actor, JointReward, SingleAgentView
 from trainer.views import goal_sampler, goals_for
 
@@ -57,11 +57,13 @@ def combination_count(env_name: str, n_agents: int) -> int:
 
 def train_joint(env_name: str, goal: str, task_policies: Mapping[str, FastNetwork], spec: dict[str, Any],
                 config: PPOConfig, *, options: Mapping[str, Any], episodes: int, seed: int,
-                progress: ProgressCallback | None = None) -> tuple[TrainResult, dict[str, Any]]:
+                progress: ProgressCallback | None = None, checkpoint: Checkpoint | None = None,
+                ) -> tuple[TrainResult, dict[str, Any]]:
     """Train the joint learner for one combination; the result and its training cost."""
     combination = parse_combination(goal)
     view = joint_view(env_name, combination, task_policies, options, seed)
-    result = train(view, spec, config, episodes=episodes, seed=seed, progress=progress)
+    result = train(view, spec, config, episodes=episodes, seed=seed, progress=progress,
+                   checkpoint=checkpoint)
     cost = {
         "combination": combination,
         "wall_time_s": round(result.wall_time_s, 3),

@@ -487,7 +487,7 @@ def run_plan(
     split over machines or sessions. Their inputs must be in the store or selected too; a job
     whose input is neither fails with that said, and nothing else is trained for it.
 
-    With ``checkpoint_dir``, task and interaction jobs save their state there every
+    With ``checkpoint_dir``, PPO jobs (task, interaction, joint) save their state there every
     ``checkpoint_every_s`` seconds, and a job stopped mid-way resumes from its last save.
     """
     from policy_store.store import PolicyStore

@@ -46,13 +46,16 @@ def _particle_views(kind: str) -> Any:
         return task_view("particle", "a0", {"n_agents": 1, "max_steps": 10})[0]
     from policy_store.networks import init_tensors, parse_spec
     from trainer.fast import FastNetwork
+    from trainer.joint import joint_view
 
     spec = parse_spec(paper_spec("task", (4, 10, 10), action_count=5, hidden=(16, 16)))
-    return interaction_view("particle", "a0", FastNetwork(spec, init_tensors(spec, 3)),
-                            {"max_steps": 10}, seed=0)
+    partner = FastNetwork(spec, init_tensors(spec, 3))
+    if kind == "joint":
+        return joint_view("particle", ["a0", "e4"], {"e4": partner}, {"max_steps": 10}, 0)
+    return interaction_view("particle", "a0", partner, {"max_steps": 10}, seed=0)
 
 
-@pytest.mark.parametrize("kind", ["task", "interaction"])
+@pytest.mark.parametrize("kind", ["task", "interaction", "joint"])
 def test_a_stopped_run_resumes_to_the_same_weights(kind: str, tmp_path: Path) -> None:
     spec = paper_spec("task", (4, 10, 10), action_count=5, hidden=(16, 16))
     whole = train(_particle_views(kind), spec, SMALL, episodes=60, seed=2)
