@@ -103,17 +103,22 @@ def _check_goal_episodes(section: dict[str, Any], goals: list[str], where: str) 
         raise PlanError(f"{where}.goal_episodes: {unknown} not among the section's goals {goals}")
 
 
+def _checked_table(section: dict[str, Any], key: str, where: str, config: Any) -> tuple[dict[str, Any], Any]:
+    """The section's ``key`` table and ``config.from_dict`` of it; a PlanError names the key."""
+    table = _table(section, key, where)
+    try:
+        return table, config.from_dict(table)
+    except (TypeError, ValueError) as exc:
+        raise PlanError(f"{where}.{key}: {exc}") from None
+
+
 def _restart(section: dict[str, Any], where: str, episodes: int) -> dict[str, Any]:
     """The section's ``restart`` table, checked as a ``RestartRule`` against the job's budget."""
     from trainer.ppo import RestartRule
 
-    table = _table(section, "restart", where)
-    if not table:
+    if not _table(section, "restart", where):  # absent or empty: one run
         return {}
-    try:
-        rule = RestartRule.from_dict(table)
-    except (TypeError, ValueError) as exc:
-        raise PlanError(f"{where}.restart: {exc}") from None
+    table, rule = _checked_table(section, "restart", where, RestartRule)
     if rule.by_episode >= episodes:
         raise PlanError(f"{where}.restart.by_episode ({rule.by_episode}) must be below the job's "
                         f"budget of {episodes} episodes")
@@ -126,12 +131,7 @@ def _calibration(section: dict[str, Any], where: str) -> dict[str, Any] | None:
 
     if "critic_calibration" not in section:
         return None
-    table = _table(section, "critic_calibration", where)
-    try:
-        CalibrationConfig.from_dict(table)
-    except (TypeError, ValueError) as exc:
-        raise PlanError(f"{where}.critic_calibration: {exc}") from None
-    return table
+    return _checked_table(section, "critic_calibration", where, CalibrationConfig)[0]
 
 
 def _table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
@@ -269,12 +269,7 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
 def _gpl_settings(section: dict[str, Any], where: str) -> dict[str, Any]:
     from trainer.gpl import GPLConfig
 
-    settings = _table(section, "gpl", where)
-    try:
-        GPLConfig.from_dict(settings)
-    except (TypeError, ValueError) as exc:
-        raise PlanError(f"{where}.gpl: {exc}") from None
-    return settings
+    return _checked_table(section, "gpl", where, GPLConfig)[0]
 
 
 def select_jobs(plan: Plan, patterns: Sequence[str]) -> set[str]:
