@@ -91,8 +91,13 @@ def _load_inputs(store: PolicyStore, ctx: RunContext) -> dict[str, LoadedPolicy]
 
 
 def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
-    return {"summary": result.summary(),
-            "curves": curves.ppo_curves(result.episodes.returns, result.episodes.completed, result.updates)}
+    meta: dict[str, Any] = {
+        "summary": result.summary(),
+        "curves": curves.ppo_curves(result.episodes.returns, result.episodes.completed, result.updates),
+    }
+    if result.resumed:  # bit-identical only when every save came from this code revision
+        meta["resumed_from_checkpoint"] = result.resumed
+    return meta
 
 
 def _checkpoint(job: JobSpec, ctx: RunContext) -> Checkpoint | None:
@@ -100,7 +105,7 @@ def _checkpoint(job: JobSpec, ctx: RunContext) -> Checkpoint | None:
     if ctx.checkpoint_dir is None:
         return None
     path = Path(ctx.checkpoint_dir) / f"{_safe_name(job.id)}-{job.fingerprint}.ckpt"
-    return Checkpoint(path, ctx.checkpoint_every_s, tag=job.fingerprint)
+    return Checkpoint(path, ctx.checkpoint_every_s, tag=job.fingerprint, writer=ctx.code_revision)
 
 
 def _train_ppo_job(job: JobSpec, inputs: dict[str, LoadedPolicy], spec: dict[str, Any],

@@ -409,6 +409,8 @@ class TrainResult:
     wall_time_s: float
     abandoned: bool = False
     """True when a :class:`RestartRule` stopped this run before its budget."""
+    resumed: list[dict[str, Any]] = field(default_factory=list)
+    """Each time the run resumed from a :class:`Checkpoint`: at which episode, whose save."""
 
     def tensors(self) -> dict[str, np.ndarray]:
         """The trained weights, named as the artifact format names them."""
@@ -448,6 +450,8 @@ class Checkpoint:
     """Seconds between saves (the first after ``every_s``)."""
     tag: str = ""
     """What the file belongs to (a job's fingerprint): a file with another tag is ignored."""
+    writer: str = ""
+    """Who saves (the trainer's code revision): a resumed run records whose save it continued."""
 
     def load(self) -> dict[str, Any] | None:
         """The saved state, if there is one for this tag."""
@@ -460,7 +464,7 @@ class Checkpoint:
         """Write ``state`` atomically (a crash mid-write leaves the previous save)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".tmp")
-        torch.save({**state, "tag": self.tag}, tmp)
+        torch.save({**state, "tag": self.tag, "writer": self.writer}, tmp)
         os.replace(tmp, self.path)
 
     def remove(self) -> None:
@@ -553,6 +557,7 @@ def train(
         fast = FastNetwork.from_module(parsed, module)  # views: they follow the optimiser's steps
         runner = _Runner(env, seed)
         history: list[dict[str, float]] = []
+        resumed: list[dict[str, Any]] = []
         abandoned = False
         start = time.perf_counter()
         saved = checkpoint.load() if checkpoint is not None else None
@@ -561,6 +566,9 @@ def train(
             optimizer.load_state_dict(saved["optimizer"])
             generator.set_state(saved["generator"])
             runner, history = saved["runner"], saved["history"]
+            resumed = [*saved.get("resumed", []),
+                       {"episode": len(runner.log.returns), "env_steps": runner.env_steps,
+                        "saved_by": saved.get("writer", "")}]
             # The saved env's state goes into the caller's env object, so that whatever the
             # caller does with it next (a restart's next attempt) sees the state it would have.
             vars(env).update(vars(runner.env))
@@ -595,7 +603,7 @@ def train(
                     and len(runner.log.returns) < episodes:
                 checkpoint.save({"seed": seed, "module": module.state_dict(),
                                  "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-                                 "runner": runner, "history": history,
+                                 "runner": runner, "history": history, "resumed": resumed,
                                  "wall_time_s": time.perf_counter() - start, **(checkpoint_extra or {})})
                 last_save = time.perf_counter()
         wall = time.perf_counter() - start
@@ -604,7 +612,7 @@ def train(
     finally:
         torch.set_num_threads(threads)
     return TrainResult(module.eval(), parsed.to_json(), runner.log, history, runner.env_steps, wall,
-                       abandoned)
+                       abandoned, resumed)
 
 
 def train_with_restarts(

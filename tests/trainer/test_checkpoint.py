@@ -59,7 +59,7 @@ def _particle_views(kind: str) -> Any:
 def test_a_stopped_run_resumes_to_the_same_weights(kind: str, tmp_path: Path) -> None:
     spec = paper_spec("task", (4, 10, 10), action_count=5, hidden=(16, 16))
     whole = train(_particle_views(kind), spec, SMALL, episodes=60, seed=2)
-    ckpt = Checkpoint(tmp_path / "job.ckpt", every_s=0.0, tag="fp")
+    ckpt = Checkpoint(tmp_path / "job.ckpt", every_s=0.0, tag="fp", writer="rev-a")
     with pytest.raises(Stop):
         train(_particle_views(kind), spec, SMALL, episodes=60, seed=2, checkpoint=ckpt,
               progress=_stop_after(4))
@@ -69,6 +69,9 @@ def test_a_stopped_run_resumes_to_the_same_weights(kind: str, tmp_path: Path) ->
                     progress=ticks.append)
     _same(resumed, whole)
     assert len(ticks) == len(whole.updates) - 3  # it went on from update 3, not from scratch
+    episode = int(whole.updates[2]["episodes"])
+    assert resumed.resumed == [{"episode": episode, "env_steps": int(whole.updates[2]["env_steps"]),
+                                "saved_by": "rev-a"}] and whole.resumed == []
     assert not ckpt.path.exists()  # removed once the run ended
     assert resumed.wall_time_s > 0
 
