@@ -561,7 +561,7 @@ def train(
         abandoned = False
         start = time.perf_counter()
         saved = checkpoint.load() if checkpoint is not None else None
-        if saved is not None and saved.get("seed") == seed:
+        if saved is not None and saved.get("seed") == seed and "runner" in saved:
             module.load_state_dict(saved["module"])
             optimizer.load_state_dict(saved["optimizer"])
             generator.set_state(saved["generator"])
@@ -652,6 +652,8 @@ def train_with_restarts(
         attempts.append(record)
         if not result.abandoned:
             return result, attempts
+        if checkpoint is not None:  # a stop before the next attempt's first save resumes there
+            checkpoint.save({"attempt": attempt + 1, "attempts": list(attempts)})
         if progress is not None:
             progress({"episodes": float(record["episodes"]), "attempt": float(attempt + 1),
                       "abandoned": 1.0, "window_completion": float(record["window_completion"])})

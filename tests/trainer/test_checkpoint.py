@@ -156,3 +156,23 @@ def test_the_cli_refuses_a_negative_interval(tmp_path: Path) -> None:
            f"sqlite:///{tmp_path}/s.sqlite", "--checkpoint-every", "-5"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode != 0 and "--checkpoint-every must be 0 (off)" in done.stderr
+
+
+def test_a_stop_between_two_attempts_resumes_at_the_next_attempt(tmp_path: Path) -> None:
+    whole, attempts = train_with_restarts(Coin(unlucky={0}), SPEC, SMALL, episodes=300, seed=0,
+                                          rule=RULE)
+    ckpt = Checkpoint(tmp_path / "job.ckpt", every_s=0.0, tag="fp")
+    with pytest.raises(Stop):  # in attempt 2's first update, before its first save
+        train_with_restarts(Coin(unlucky={0}), SPEC, SMALL, episodes=300, seed=0, rule=RULE,
+                            checkpoint=ckpt, progress=_stop_after(3))
+    marker = ckpt.load()
+    assert marker["attempt"] == 1 and "runner" not in marker and marker["attempts"][0]["abandoned"]
+    ticks: list[dict[str, float]] = []
+    resumed, again = train_with_restarts(Coin(unlucky={0}), SPEC, SMALL, episodes=300, seed=0,
+                                         rule=RULE, checkpoint=ckpt, progress=ticks.append)
+    _same(resumed, whole)
+    assert {t["attempt"] for t in ticks} == {2.0} and len(ticks) == len(whole.updates)
+    def untimed(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in records]
+
+    assert untimed(again) == untimed(attempts)  # attempt 1's record came through the marker
