@@ -102,9 +102,19 @@ def submit(driver: webdriver.Chrome, by: str, selector: str) -> None:
     The next page may hold the same selectors as this one (an error box, say): looking for them
     before the old page is gone would find, and then lose, the old ones.
     """
+    _loaded(driver)
     page = driver.find_element(By.TAG_NAME, "html")
     driver.find_element(by, selector).click()
     WebDriverWait(driver, 20).until(ec.staleness_of(page))
+    _loaded(driver)
+
+
+def _loaded(driver: webdriver.Chrome) -> None:
+    """Wait until the current document has finished loading. On a loaded machine the next page
+    can still be replacing a half-parsed one when a test looks for its elements, and Chrome then
+    refuses the click ("Node with given id does not belong to the document")."""
+    WebDriverWait(driver, 20).until(
+        lambda d: d.execute_script("return document.readyState") == "complete")
 
 
 def sign_in(driver: webdriver.Chrome, base: str, secret: str) -> None:
