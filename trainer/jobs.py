@@ -108,12 +108,13 @@ def _checkpoint(job: JobSpec, ctx: RunContext) -> Checkpoint | None:
     return Checkpoint(path, ctx.checkpoint_every_s, tag=job.fingerprint, writer=ctx.code_revision)
 
 
-def _train_ppo_job(job: JobSpec, inputs: dict[str, LoadedPolicy], spec: dict[str, Any],
-                   progress: Callable[[dict[str, float]], None],
+def _train_ppo_job(job: JobSpec, partners: dict[str, FastNetwork], inputs: dict[str, LoadedPolicy],
+                   spec: dict[str, Any], progress: Callable[[dict[str, float]], None],
                    checkpoint: Checkpoint | None = None) -> tuple[TrainResult, dict[str, Any]]:
+    """A task, interaction or joint job; ``partners`` are ``inputs`` on the fast path (the
+    calibration refits a partner from its stored tensors)."""
     config = PPOConfig.from_dict(job.ppo)
     rule = RestartRule.from_dict(job.restart) if job.restart else None
-    partners = {goal: FastNetwork(p.spec, p.tensors) for goal, p in inputs.items()}
     extra: dict[str, Any] = {}
     if job.kind in ("task", "interaction"):
         if job.kind == "task":
@@ -246,7 +247,7 @@ def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
             tensors, meta = _train_gi_job(job, networks, spec, report)
         else:
             spec = _spec_for(job)
-            result, meta = _train_ppo_job(job, inputs, spec, progress, _checkpoint(job, ctx))
+            result, meta = _train_ppo_job(job, networks, inputs, spec, progress, _checkpoint(job, ctx))
             meta |= _ppo_metadata(result)
             tensors = result.tensors()
         meta |= {
