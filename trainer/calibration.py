@@ -26,7 +26,7 @@ import numpy as np
 
 from policy_store.networks import NetworkSpec, build_loaded_module
 from trainer import envs
-from trainer.config import from_table
+from trainer.config import check_ints, from_table
 from trainer.fast import FastNetwork, sample_action
 from trainer.single_agent import NEUTRAL_ACTION
 from trainer.views import goal_sampler
@@ -52,16 +52,10 @@ class CalibrationConfig:
     """The discount of the returns (the partner's PPO γ)."""
 
     def __post_init__(self) -> None:
-        for name in ("still_episodes", "random_episodes"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"critic_calibration.{name} must be a non-negative integer, got {value!r}")
+        check_ints(self, "critic_calibration", ("still_episodes", "random_episodes"), low=0)
         if self.still_episodes + self.random_episodes < 1:
             raise ValueError("critic_calibration needs at least one episode")
-        for name in ("epochs", "batch_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"critic_calibration.{name} must be a positive integer, got {value!r}")
+        check_ints(self, "critic_calibration", ("epochs", "batch_size"))
         if not self.learning_rate > 0 or not 0.0 <= self.gamma <= 1.0:
             raise ValueError("critic_calibration: learning_rate must be positive and gamma in [0, 1]")
 

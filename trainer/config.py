@@ -14,3 +14,13 @@ def from_table(cls: type[T], values: dict[str, Any], section: str) -> T:
     if unknown:
         raise ValueError(f"unknown {section} setting(s) {unknown}; known: {sorted(known)}")
     return cls(**values)
+
+
+def check_ints(config: object, section: str, names: tuple[str, ...], *, low: int = 1) -> None:
+    """Each named field of ``config`` is an integer (not a bool) of at least ``low`` (1 or 0); a
+    ValueError names ``section.field`` otherwise."""
+    kind = {1: "positive", 0: "non-negative"}[low]
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{section}.{name} must be a {kind} integer, got {value!r}")

@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from policy_store.networks import NetworkSpec, build_module, parse_spec
-from trainer.config import from_table
+from trainer.config import check_ints, from_table
 from trainer.fast import FastNetwork, sample_action
 
 AnnealUnit = Literal["episodes", "env_steps", "updates"]
@@ -494,10 +494,7 @@ class RestartRule:
     """At most this many runs; the last one is never abandoned."""
 
     def __post_init__(self) -> None:
-        for name in ("by_episode", "window", "attempts"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"restart.{name} must be a positive integer, got {value!r}")
+        check_ints(self, "restart", ("by_episode", "window", "attempts"))
         if self.window > self.by_episode:
             raise ValueError(f"restart.window ({self.window}) must not exceed restart.by_episode "
                              f"({self.by_episode})")
