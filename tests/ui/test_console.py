@@ -100,20 +100,25 @@ def submit(driver: webdriver.Chrome, by: str, selector: str) -> None:
     """Click what loads another page (a form button, a link) and wait until it has replaced this one.
 
     The next page may hold the same selectors as this one (an error box, say): looking for them
-    before the old page is gone would find, and then lose, the old ones.
+    before the old page is gone would find, and then lose, the old ones. The old document is marked
+    with a script variable and the wait is for a complete document without it. Selenium's
+    ``staleness_of`` is not used: on a loaded machine Chrome answers its probe of the old element
+    with "Node with given id does not belong to the document", an unknown error rather than a
+    stale-element one, and the wait gave up (CI, 2026-12-12).
     """
     _loaded(driver)
-    page = driver.find_element(By.TAG_NAME, "html")
+    driver.execute_script("window.__coexistPrevious = true;")
     driver.find_element(by, selector).click()
-    WebDriverWait(driver, 20).until(ec.staleness_of(page))
-    _loaded(driver)
+    WebDriverWait(driver, 20, ignored_exceptions=(WebDriverException,)).until(
+        lambda d: d.execute_script(
+            "return window.__coexistPrevious === undefined && document.readyState === 'complete';"))
 
 
 def _loaded(driver: webdriver.Chrome) -> None:
     """Wait until the current document has finished loading. On a loaded machine the next page
     can still be replacing a half-parsed one when a test looks for its elements, and Chrome then
     refuses the click ("Node with given id does not belong to the document")."""
-    WebDriverWait(driver, 20).until(
+    WebDriverWait(driver, 20, ignored_exceptions=(WebDriverException,)).until(
         lambda d: d.execute_script("return document.readyState") == "complete")
 
 
