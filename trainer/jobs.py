@@ -255,6 +255,7 @@ def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
             "seed": job.seed,
             "budget": {"episodes": job.episodes},
             "env_options": job.env_options,
+            "env_revision": envs.make(job.env).spec().revision,
             "code_revision": ctx.code_revision,
             "trainer": "coexist.trainer/1",
         }

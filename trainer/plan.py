@@ -156,7 +156,8 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             raise PlanError(f"{source}: '{key}' must be a non-empty string")
     name, env_name = raw["name"], raw["env"]
     try:
-        env_goals = tuple(envs.make(env_name).goals)
+        probe = envs.make(env_name)
+        env_goals, env_revision = tuple(probe.goals), probe.spec().revision
     except ValueError as exc:
         raise PlanError(f"{source}: env: {exc}") from None
     seeds = raw.get("seeds", [0])
@@ -210,6 +211,8 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             gpl = _gpl_settings(section, where) if kind == "gpl" else {}
             if kind == "gpl":  # only here: the other kinds' fingerprints stay as they were
                 payload["gpl"] = gpl
+            if env_revision > 1:  # an env's revision 1 keeps the fingerprints from before revisions
+                payload["env_revision"] = env_revision
             calibration = _calibration(section, where) if kind == "interaction" else None
             if calibration is not None:  # likewise: only plans that calibrate get a new fingerprint
                 payload["critic_calibration"] = calibration

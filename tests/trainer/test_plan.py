@@ -85,6 +85,7 @@ def test_tiny_plan_end_to_end_then_everything_is_skipped(database_url: str, tmp_
     assert meta["seed"] == 0 and meta["plan"]["name"] == "tiny" and meta["budget"] == {"episodes": 20}
     assert meta["hyperparameters"]["rollout_steps"] == 100 and meta["hyperparameters"]["gamma"] == 0.99
     assert len(meta["curves"]["episode_return"]) == 20 and meta["code_revision"]
+    assert meta["env_revision"] == 1  # particle is at its first revision
     gi = store.get_version("particle/goal_inference@1")
     assert len(gi.metadata["accuracy_by_time"]) == 10
     assert gi.trained_against == ("particle/task/a0@1", "particle/task/e4@1")
@@ -165,6 +166,19 @@ def test_fingerprints_change_with_settings_and_inputs() -> None:
     raw = _tiny_raw()
     raw["joint"]["episodes"] = 11
     assert {j.id for j in parse_plan(raw).jobs if j.fingerprint != fp[j.id]} == {"joint/e4+a0/seed0"}
+
+
+def test_an_env_revision_from_2_on_is_part_of_every_fingerprint(monkeypatch: pytest.MonkeyPatch) -> None:
+    import trainer.envs.cooking as cooking
+
+    plan = ROOT / "trainer" / "plans" / "cooking.toml"
+    now = {j.id: j.fingerprint for j in load_plan(plan).jobs}
+    monkeypatch.setattr(cooking, "REVISION", 1)
+    before = {j.id: j.fingerprint for j in load_plan(plan).jobs}
+    assert cooking.REVISION == 1 and all(now[k] != before[k] for k in now)
+    # Revision 1 keeps the fingerprints from before revisions existed: this one named the
+    # bread_banana task run's checkpoint file in the fourth session.
+    assert before["task/bread_banana/seed0"].startswith("cc7ec3e47fcc1475")
 
 
 def test_goal_episodes_override_one_goals_budget_and_only_its_fingerprint() -> None:

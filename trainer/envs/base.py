@@ -41,6 +41,11 @@ class EnvSpec:
     goals: tuple[str, ...]
     options: dict[str, Any] = field(default_factory=dict)
     max_agents: int = 2
+    revision: int = 1
+    """Bumped when a change to the environment alters what training learns (its rewards, its
+    dynamics). From revision 2 on it is part of every training job's fingerprint, so that versions
+    trained on an earlier revision are not taken for this one's; revision 1 leaves fingerprints as
+    they were before revisions existed."""
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-able form for the store and the API."""
@@ -51,6 +56,7 @@ class EnvSpec:
             "goals": list(self.goals),
             "options": dict(self.options),
             "max_agents": self.max_agents,
+            "revision": self.revision,
         }
 
 

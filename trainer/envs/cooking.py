@@ -116,11 +116,16 @@ LEFT_GOALS = GOALS[:3]
 RIGHT_GOALS = GOALS[3:]
 """Recipes the right room can cook."""
 
-NODES = (
-    "first chopped", "second chopped", "first on a plate", "second on a plate", "both on one plate",
-)
-"""A recipe's nodes, each a predicate on the world; an agent's sub-goals are these plus delivery."""
+NODES = ("first chopped", "second chopped", "one on a plate", "both on one plate")
+"""A recipe's nodes, each a predicate on the world; an agent's sub-goals are these plus delivery.
+
+The plate nodes count, as CookingZoo's recipe tree does, how much of the dish one plate holds: a
+second plate with the other ingredient earns nothing. (Revision 1 had a node per ingredient on any
+plate; two half-dishes on two plates then earned as much as one, and no move leads on from there:
+nothing comes off a plate. Most right-room task runs ended in that state and never delivered.)"""
 SUBGOALS_TOTAL = len(NODES) + 1
+REVISION = 2
+"""The environment's revision: bumped when a change alters what training learns (see ``EnvSpec``)."""
 
 # --------------------------------------------------------------------------------------------
 # Observation layers. Item codes double as layer indices: fresh ingredient t is code t, chopped
@@ -361,6 +366,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
             options["goals"] = dict(goals) if isinstance(goals, Mapping) else list(goals)
         return EnvSpec(
             name="cooking",
+            revision=REVISION,
             observation_shapes={
                 "task": OBS_SHAPE,
                 "interaction": OBS_SHAPE,
@@ -784,17 +790,17 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
             base[item, cell] = value
 
     def _node_mask(self, i: int) -> int:
-        """Which of agent ``i``'s recipe NODES the world satisfies now, as a bit mask."""
+        """Which of agent ``i``'s recipe NODES the world satisfies now, as a bit mask. A plate
+        counts when it holds nothing outside the recipe; the best such plate sets the plate nodes."""
         a, b = self._recipe[i]
         mask = (1 if self._chopped[a] else 0) | (2 if self._chopped[b] else 0)
         for plate in self._plates:
             contents = plate.contents
-            if not contents:
+            if not contents or not all(t in (a, b) for t in contents):
                 continue
-            has_a = a in contents
-            has_b = b in contents
-            if (has_a or has_b) and all(t in (a, b) for t in contents):
-                mask |= (4 if has_a else 0) | (8 if has_b else 0) | (16 if has_a and has_b else 0)
+            if a in contents and b in contents:
+                return mask | 12
+            mask |= 4
         return mask
 
     def _info(self, i: int) -> dict[str, Any]:

@@ -63,7 +63,7 @@ SALAD_SCRIPT = [
     LEFT,   # 7  a plate from the dispenser at (0, 3)
     UP,     # 8  to (1, 2)
     UP,     # 9  to (1, 1)
-    LEFT,   # 10 the chopped lettuce onto the plate       +5 lettuce on a plate
+    LEFT,   # 10 the chopped lettuce onto the plate       +5 one on a plate
     RIGHT,  # 11 to (2, 1)
     RIGHT,  # 12 put the plate on the counter at (3, 1)
     DOWN,   # 13 to (2, 2)
@@ -76,13 +76,13 @@ SALAD_SCRIPT = [
     RIGHT,  # 20 pick up the plate from (3, 1)
     DOWN,   # 21 to (2, 2)
     DOWN,   # 22 to (2, 3)
-    RIGHT,  # 23 the chopped tomato onto the plate        +5 tomato on a plate, +5 both on one plate
+    RIGHT,  # 23 the chopped tomato onto the plate        +5 both on one plate
     UP,     # 24 to (2, 2)
     UP,     # 25 to (2, 1)
     UP,     # 26 deliver at (2, 0)                        +20
 ]
-SALAD_BONUS = {4: 5.0, 10: 5.0, 17: 5.0, 23: 10.0, 26: 20.0}
-SALAD_SUBGOALS = {4: 1, 10: 2, 17: 3, 23: 5, 26: 6}
+SALAD_BONUS = {4: 5.0, 10: 5.0, 17: 5.0, 23: 5.0, 26: 20.0}
+SALAD_SUBGOALS = {4: 1, 10: 2, 17: 3, 23: 4, 26: 5}
 
 
 # ------------------------------------------------------------------------------------ map
@@ -127,7 +127,7 @@ def test_salad_cooked_end_to_end_with_exact_rewards() -> None:
     env = kitchen(n_agents=1, goals=["tomato_lettuce"])
     _, infos = start(env, positions={"agent_0": (1, 2)}, items=SALAD_ITEMS)
     assert infos["agent_0"] == {"goal": "tomato_lettuce", "subgoals_done": 0,
-                                "subgoals_total": 6, "completed": False}
+                                "subgoals_total": 5, "completed": False}
     total = 0.0
     done = 0
     for t, action in enumerate(SALAD_SCRIPT, start=1):
@@ -139,7 +139,7 @@ def test_salad_cooked_end_to_end_with_exact_rewards() -> None:
         assert terms["agent_0"] is (t == 26) and truncs["agent_0"] is False
         total += rewards["agent_0"]
     assert infos["agent_0"]["completed"] is True
-    assert total == pytest.approx(45.0 - 26 * TIME)
+    assert total == pytest.approx(40.0 - 26 * TIME)
     assert env.agents == []
     with pytest.raises(RuntimeError, match="reset"):
         env.step({})
@@ -150,7 +150,7 @@ def test_reward_numbers_are_options_and_step_limit_truncates() -> None:
                   delivery_reward=7.0, time_penalty=1.0, max_steps=30)
     start(env, positions={"agent_0": (1, 2)}, items=SALAD_ITEMS)
     rewards = [env.step({"agent_0": a})[1]["agent_0"] for a in SALAD_SCRIPT]
-    expected = [{4: 2.0, 10: 2.0, 17: 2.0, 23: 4.0, 26: 7.0}.get(t, 0.0) - 1.0 / 30
+    expected = [{4: 2.0, 10: 2.0, 17: 2.0, 23: 2.0, 26: 7.0}.get(t, 0.0) - 1.0 / 30
                 for t in range(1, 27)]
     assert rewards == pytest.approx(expected)
 
@@ -169,12 +169,27 @@ def test_a_wrong_ingredient_on_the_plate_loses_a_node() -> None:
                      items=[("chopped_tomato", (0, 2)), ("chopped_onion", (3, 1))])
     assert infos["agent_0"]["subgoals_done"] == 1  # the tomato starts chopped: no reward for it
     steps = [(LEFT, 0.0, 1), (UP, 0.0, 1), (LEFT, 5.0, 2), (UP, 0.0, 2), (RIGHT, 0.0, 2),
-             (RIGHT, -5.0, 1)]  # the onion joins the tomato's plate: "tomato on a plate" is lost
+             (RIGHT, -5.0, 1)]  # the onion joins the tomato's plate: "one on a plate" is lost
     for action, bonus, done in steps:
         _, rewards, _, _, infos = env.step({"agent_0": action})
         assert rewards["agent_0"] == pytest.approx(bonus - TIME)
         assert infos["agent_0"]["subgoals_done"] == done
     assert env.layout()["holding"]["agent_0"] == "plate[onion,tomato]"
+
+
+def test_a_second_half_dish_on_its_own_plate_earns_nothing() -> None:
+    # Revision 1 paid +5 for the lettuce on a second plate: two half-dishes, which no move can
+    # join, were worth as much as one, and most right-room task runs ended there.
+    env = kitchen(n_agents=1, goals=["tomato_lettuce"])
+    _, infos = start(env, positions={"agent_0": (1, 3)},
+                     items=[("plate[tomato]", (3, 4)), ("chopped_lettuce", (0, 2))])
+    assert infos["agent_0"]["subgoals_done"] == 3  # both chopped, one on a plate
+    for action in (LEFT, UP, LEFT, DOWN, DOWN, RIGHT, RIGHT):  # a new plate, the lettuce onto it,
+        _, rewards, _, _, infos = env.step({"agent_0": action})  # then into the tomato's plate
+        assert rewards["agent_0"] == pytest.approx(-TIME)
+        assert infos["agent_0"]["subgoals_done"] == 3
+    assert env.layout()["holding"]["agent_0"] == "plate[lettuce]"  # plates do not merge
+    assert ("plate[tomato]", (3, 4)) in env.layout()["items"]
 
 
 def test_a_plate_holds_two_and_delivery_takes_only_the_own_dish() -> None:
