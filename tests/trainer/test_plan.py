@@ -46,12 +46,12 @@ def _digests(store: PolicyStore) -> dict[str, str]:
 
 
 def test_every_shipped_plan_parses_into_the_papers_graph() -> None:
-    budgets = {"cooking": 6000, "particle": 200, "foraging": 1000}
-    longer = {"bread_tomato", "bread_carrot", "bread_banana", "bread_pepper"}  # cooking's right room
+    # The paper's budgets, but cooking's 10000 (its 6000 left recipes at 81-96%, short of 90%).
+    budgets = {"cooking": 10000, "particle": 200, "foraging": 1000}
     for env, episodes in budgets.items():
         plan = load_plan(ROOT / "trainer" / "plans" / f"{env}.toml")
         tasks = [j for j in plan.jobs if j.kind == "task"]
-        assert tasks and all(j.episodes == (10000 if j.goal in longer else episodes) for j in tasks)
+        assert tasks and all(j.episodes == episodes for j in tasks)
         for job in plan.jobs:
             if job.kind != "task":
                 assert plan.depends[job.id] and all(d.startswith("task/") for d in plan.depends[job.id])
