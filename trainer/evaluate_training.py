@@ -44,8 +44,10 @@ def _network(store: PolicyStore, ref: str) -> FastNetwork:
 
 
 def _run_episodes(view: SingleAgentView, act: Callable[[np.ndarray], int], episodes: int) -> dict[str, float]:
-    """Completion rate, mean return and mean length of ``episodes`` episodes of ``view``."""
+    """Completion rate, mean return and mean length of ``episodes`` episodes of ``view``; where the
+    env reports sub-goals (cooking), how many episodes ended with how many of them done."""
     returns, completed, lengths = [], [], []
+    ends: dict[str, int] = {}
     for episode in range(episodes):
         obs = view.reset(seed=EVAL_SEED + episode)
         total, steps, done = 0.0, 0, False
@@ -58,9 +60,14 @@ def _run_episodes(view: SingleAgentView, act: Callable[[np.ndarray], int], episo
         returns.append(total)
         completed.append(bool(info.get("completed", False)))
         lengths.append(steps)
-    return {"completion_rate": float(np.mean(completed)), "mean_return": float(np.mean(returns)),
-            "return_se": float(np.std(returns, ddof=1) / np.sqrt(episodes)) if episodes > 1 else 0.0,
-            "mean_length": float(np.mean(lengths))}
+        if "subgoals_done" in info:
+            ends[str(info["subgoals_done"])] = ends.get(str(info["subgoals_done"]), 0) + 1
+    out = {"completion_rate": float(np.mean(completed)), "mean_return": float(np.mean(returns)),
+           "return_se": float(np.std(returns, ddof=1) / np.sqrt(episodes)) if episodes > 1 else 0.0,
+           "mean_length": float(np.mean(lengths))}
+    if ends:
+        out["subgoals_at_end"] = dict(sorted(ends.items(), key=lambda kv: int(kv[0])))
+    return out
 
 
 def evaluate_task(store: PolicyStore, job: JobSpec, ref: str, episodes: int) -> dict[str, Any]:

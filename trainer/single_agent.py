@@ -164,7 +164,11 @@ class SingleAgentView:
                 terminated, truncated = result.terminated, result.truncated
             else:
                 terminated = True
-        return observation, reward, terminated, truncated, {"completed": result.completed}
+        info: dict[str, Any] = {"completed": result.completed}
+        scored = infos.get(self.paired_with or self.learner)  # whose completion the reward reports
+        if scored is not None and "subgoals_done" in scored:
+            info["subgoals_done"] = scored["subgoals_done"]
+        return observation, reward, terminated, truncated, info
 
     def _finish_without_learner(self, reward: float) -> tuple[float, RewardStep]:
         """Step the others to the episode's end; their rewards join the learner's last step."""

@@ -27,6 +27,7 @@ def test_the_tiny_plans_policies_are_evaluated_reproducibly(tmp_path: Path) -> N
         for mode in ("sampled", "greedy"):
             assert result[mode]["mean_length"] == 10  # tiny's max_steps: particle episodes run to the limit
             assert 0.0 <= result[mode]["completion_rate"] <= 1.0
+            assert "subgoals_at_end" not in result[mode]  # particle has no sub-goals
     helped = figures["interaction"]["a0"]
     assert helped["partner"] == "particle/task/a0@1"
     assert helped["return_gain"] == helped["helped"]["mean_return"] - helped["alone"]["mean_return"]
@@ -62,3 +63,18 @@ def test_a_jobs_cost_counts_its_abandoned_attempts_and_its_critic_calibration() 
     calibrated = _cost(SimpleNamespace(metadata={"summary": summary,
                                                  "critic_calibration": {"wall_time_s": 21.5}}))
     assert calibrated["wall_time_s"] == 121.5 and calibrated["critic_calibration_s"] == 21.5
+
+
+def test_cooking_episodes_report_how_far_they_got() -> None:
+    import numpy as np
+
+    from trainer.evaluate_training import _run_episodes
+    from trainer.views import task_view
+
+    view, _ = task_view("cooking", "bread_tomato", {"max_steps": 60})
+    coin = np.random.default_rng(3)
+    result = _run_episodes(view, lambda obs: int(coin.integers(5)), 12)
+    ends = result["subgoals_at_end"]
+    assert sum(ends.values()) == 12 and all(0 <= int(k) <= 5 for k in ends)
+    assert result["completion_rate"] == ends.get("5", 0) / 12  # 5 = four nodes and the delivery
+    assert len(ends) > 1  # random play ends at different stages
