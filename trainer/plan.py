@@ -22,6 +22,8 @@ import multiprocessing
 import os
 import queue
 import subprocess
+import threading
+import time
 import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -346,12 +348,25 @@ class InlineExecutor:
 _PROGRESS_QUEUE: Any = None
 
 
-def _worker_init(progress_queue: Any) -> None:
+def _worker_init(progress_queue: Any, parent: int) -> None:
     global _PROGRESS_QUEUE
+    # ``parent`` comes from the parent itself: by the time this runs (after seconds of imports to
+    # unpickle it), a killed parent's worker already has another.
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True,
+                     name="exit-with-parent").start()
     _PROGRESS_QUEUE = progress_queue
     import torch
 
     torch.set_num_threads(1)
+
+
+def _exit_with_parent(parent: int, every_s: float = 0.5) -> None:
+    """End this worker once the `coexist train` that started it is gone. A run stopped by a
+    signal to its main process alone (``kill PID``, a service manager) otherwise left its workers
+    training on, orphaned, writing checkpoints and versions that a rerun would race with."""
+    while os.getppid() == parent:
+        time.sleep(every_s)
+    os._exit(1)
 
 
 def _queue_report(job_id: str, stats: dict[str, float]) -> None:
@@ -370,7 +385,7 @@ class LocalExecutor:
         context = multiprocessing.get_context("spawn")
         self._queue = context.Queue()
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=context,
-                                         initializer=_worker_init, initargs=(self._queue,))
+                                         initializer=_worker_init, initargs=(self._queue, os.getpid()))
 
     def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
         """Queue the job on the pool."""

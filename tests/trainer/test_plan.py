@@ -131,6 +131,59 @@ def test_resume_after_a_killed_run_skips_finished_jobs_and_reproduces_the_weight
     reference.close()
 
 
+def _children(pid: int) -> set[int]:
+    """The live (not zombie) processes whose parent is ``pid``."""
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.add(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the process table from /proc")
+def test_the_workers_stop_when_the_run_is_killed(tmp_path: Path) -> None:
+    plan = tmp_path / "long.toml"  # two task jobs long enough to be running when the signal comes
+    plan.write_text(TINY.read_text().replace("episodes = 20", "episodes = 200000"))
+    url = f"sqlite:///{tmp_path}/s.sqlite"
+    _store(url, tmp_path).close()
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(plan),
+           "--only", "task/*", "--database-url", url, "--artifact-root", str(tmp_path / "artifacts"),
+           "--jobs", "2", "--no-progress", "--out", str(tmp_path / "run")]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    started = 0
+    deadline = time.monotonic() + 120
+    while started < 2 and time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        assert line, f"the run ended before its jobs started (rc {proc.poll()})"
+        started += line.rstrip().endswith("started, 200000 episodes")
+    workers: set[int] = set()
+    while len(workers) < 2 and time.monotonic() < deadline:
+        workers = {p for p in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()}
+        time.sleep(0.05)
+    assert len(workers) == 2
+    proc.send_signal(signal.SIGTERM)  # to the main process alone, as `kill PID` does
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 60  # a worker still importing torch checks once it has
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = {p: Path(f"/proc/{p}/stat").read_text()[:60] for p in workers if _alive(p)}
+    for p in left:  # do not leave them running when the assertion fails
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers outlived their killed run: {left}"
+
+
 def _tiny_raw() -> dict[str, Any]:
     return tomllib.loads(TINY.read_text())
 
