@@ -164,14 +164,14 @@ def train_plan(
             raise ValueError(str(exc)) from None
         settings = StoreSettings()
         url = database_url or settings.database_url
-        if dry_run:
-            _print_status(parsed, url, artifact_root, only)
-            return
         out_dir = out or Path("runs") / parsed.name
         if checkpoint_every < 0:
             raise ValueError("--checkpoint-every must be 0 (off) or a number of seconds, "
                              f"got {checkpoint_every}")
         checkpoints = None if checkpoint_every == 0 else (checkpoint_dir or out_dir / "checkpoints")
+        if dry_run:
+            _print_status(parsed, url, artifact_root, only, checkpoints)
+            return
         workers = jobs or default_workers()
         with _plan_progress(parsed, enabled=progress) as (on_event, report_inline):
             executor: Any
@@ -205,7 +205,8 @@ def train_plan(
             raise typer.Exit(code=1)
 
 
-def _print_status(plan: Any, url: str, artifact_root: str | None, only: list[str] | None) -> None:
+def _print_status(plan: Any, url: str, artifact_root: str | None, only: list[str] | None,
+                  checkpoints: Path | None) -> None:
     from policy_store.errors import StoreError
     from policy_store.store import PolicyStore
     from trainer.plan import plan_status
@@ -215,14 +216,29 @@ def _print_status(plan: Any, url: str, artifact_root: str | None, only: list[str
     except StoreError as exc:
         raise ValueError(str(exc)) from None
     try:
-        rows = plan_status(plan, store, only)
+        rows = plan_status(plan, store, only, checkpoints)
     finally:
         store.close()
     for row in rows:
         detail = row["ref"] or ", ".join(row.get("waits_for", []))
+        if "checkpoint" in row:
+            detail = _resumes(row["checkpoint"])
         typer.echo(f"{row['job']:<44} {row['episodes']:>6} episodes  {row['state']:<12} {detail}")
     counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "to run", "blocked", "not selected")}
     typer.echo(", ".join(f"{n} {s}" for s, n in counts.items() if n))
+
+
+def _resumes(saved: dict[str, Any]) -> str:
+    """A checkpoint's status line: where the job resumes and how its run was going."""
+    if "error" in saved:
+        return (f"checkpoint unreadable ({saved['error']}): the run would stop on it; "
+                "delete it to start afresh")
+    when = time.strftime("%Y-%m-%d %H:%M", time.localtime(saved["saved_at"]))
+    if not saved["episode"]:
+        return f"resumes with attempt {saved['attempt']} (saved {when})"
+    return (f"resumes at episode {saved['episode']}, attempt {saved['attempt']}: completion "
+            f"{saved['recent_completion']:.0%} over its last {saved['recent_episodes']} episodes "
+            f"(saved {when})")
 
 
 @contextmanager

@@ -100,12 +100,17 @@ def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
     return meta
 
 
-def _checkpoint(job: JobSpec, ctx: RunContext) -> Checkpoint | None:
+def checkpoint_for(job: JobSpec, checkpoint_dir: str | Path, every_s: float = 300.0,
+                   writer: str = "") -> Checkpoint:
     """The job's checkpoint file, named by its id and fingerprint (a changed job starts afresh)."""
+    path = Path(checkpoint_dir) / f"{_safe_name(job.id)}-{job.fingerprint}.ckpt"
+    return Checkpoint(path, every_s, tag=job.fingerprint, writer=writer)
+
+
+def _checkpoint(job: JobSpec, ctx: RunContext) -> Checkpoint | None:
     if ctx.checkpoint_dir is None:
         return None
-    path = Path(ctx.checkpoint_dir) / f"{_safe_name(job.id)}-{job.fingerprint}.ckpt"
-    return Checkpoint(path, ctx.checkpoint_every_s, tag=job.fingerprint, writer=ctx.code_revision)
+    return checkpoint_for(job, ctx.checkpoint_dir, ctx.checkpoint_every_s, ctx.code_revision)
 
 
 def _train_ppo_job(job: JobSpec, partners: dict[str, FastNetwork], inputs: dict[str, LoadedPolicy],

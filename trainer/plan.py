@@ -454,9 +454,14 @@ def register_environment(store: Any, env_name: str, actor: str) -> None:
                                spec["goals"], spec["options"], actor=actor)
 
 
-def plan_status(plan: Plan, store: Any, only: Sequence[str] | None = None) -> list[dict[str, Any]]:
+def plan_status(plan: Plan, store: Any, only: Sequence[str] | None = None,
+                checkpoint_dir: str | Path | None = None) -> list[dict[str, Any]]:
     """Each job's state against ``store``: ``done`` (with its ref), ``to run``, ``not selected``
-    (``only`` leaves it out) or ``blocked`` (an input is neither in the store nor to run)."""
+    (``only`` leaves it out) or ``blocked`` (an input is neither in the store nor to run). With
+    ``checkpoint_dir``, a job to run that has a save there says where it resumes (``checkpoint``:
+    ``Checkpoint.progress``)."""
+    from trainer.jobs import checkpoint_for
+
     selected = select_jobs(plan, only) if only else {j.id for j in plan.jobs}
     refs = {job.id: find_existing(store, job) for job in plan.jobs}
     rows, will_exist = [], {j for j, r in refs.items() if r is not None}
@@ -473,6 +478,9 @@ def plan_status(plan: Plan, store: Any, only: Sequence[str] | None = None) -> li
                 row["waits_for"] = missing
             else:
                 will_exist.add(job.id)
+            saved = checkpoint_for(job, checkpoint_dir).progress() if checkpoint_dir else None
+            if saved is not None:
+                row["checkpoint"] = saved
         rows.append(row)
     return rows
 

@@ -460,6 +460,25 @@ class Checkpoint:
         state = torch.load(self.path, weights_only=False)
         return state if state.get("tag") == self.tag else None
 
+    def progress(self, recent: int = 500) -> dict[str, Any] | None:
+        """Where the saved run stands, for a status line: the episode it resumes at, the attempt
+        (1-based), its completion rate over its last ``recent`` episodes, when it was saved."""
+        try:
+            state = self.load()
+        except Exception as exc:  # a status line names it; the run itself would fail on it
+            return {"error": f"{type(exc).__name__}: {exc}"}
+        if state is None:
+            return None
+        out: dict[str, Any] = {"attempt": int(state.get("attempt", 0)) + 1, "episode": 0,
+                               "saved_at": self.path.stat().st_mtime}
+        runner = state.get("runner")
+        if runner is not None:  # else a marker between attempts: the next one starts afresh
+            done = runner.log.completed
+            out |= {"episode": len(done), "env_steps": int(runner.env_steps),
+                    "recent_episodes": min(recent, len(done)),
+                    "recent_completion": float(np.mean(done[-recent:])) if done else 0.0}
+        return out
+
     def save(self, state: dict[str, Any]) -> None:
         """Write ``state`` atomically (a crash mid-write leaves the previous save)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
