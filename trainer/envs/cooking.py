@@ -75,6 +75,7 @@ def _reach(floor: Iterable[int]) -> frozenset[int]:
 
 
 _SPAWN = frozenset(c for c in range(CELLS) if STATION[c] == COUNTER)
+_DISPENSERS = tuple(c for c in range(CELLS) if STATION[c] == DISPENSER)
 LEFT_REACH = _reach(LEFT_FLOOR) & _SPAWN
 """Counters the left room reaches (x 0–3, the shared column included)."""
 RIGHT_REACH = _reach(RIGHT_FLOOR) & _SPAWN
@@ -166,6 +167,7 @@ OPTION_DEFAULTS: dict[str, Any] = {
     "delivery_reward": 20.0,
     "time_penalty": 5.0,
     "render_mode": None,
+    "plates_per_agent": None,
 }
 RESET_OPTIONS = ("goals", "scenario", "positions", "items")
 
@@ -272,6 +274,9 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
       left agent can reach). max_steps: the step limit (truncation). node_reward, node_penalty,
       delivery_reward: +5, 5, +20. time_penalty: the total time penalty, spread as
       ``time_penalty / max_steps`` per step. render_mode: ``None``, ``"rgb_array"`` or ``"ansi"``.
+      plates_per_agent: ``None`` (each plate dispenser gives a plate whenever asked) or how many
+      plates a dispenser gives per episode for each agent in its room (CookingZoo's dispenser
+      holds one plate, for the one agent of its kitchen).
     """
 
     metadata: ClassVar[dict[str, Any]] = {
@@ -293,6 +298,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         delivery_reward: float = 20.0,
         time_penalty: float = 5.0,
         render_mode: str | None = None,
+        plates_per_agent: int | None = None,
     ) -> None:
         self.n_agents = _check_int("n_agents", n_agents, 1, MAX_AGENTS)
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
@@ -303,6 +309,8 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         self.node_penalty = _check_number("node_penalty", node_penalty)
         self.delivery_reward = _check_number("delivery_reward", delivery_reward)
         self.time_penalty = _check_number("time_penalty", time_penalty)
+        self.plates_per_agent = (None if plates_per_agent is None
+                                 else _check_int("plates_per_agent", plates_per_agent, 1))
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"option 'render_mode' must be None, 'rgb_array' or 'ansi', got {render_mode!r}"
@@ -333,6 +341,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         self._live: list[int] = []
         self._content: list[Item | None] = [None] * CELLS
         self._plates: list[Plate] = []
+        self._plates_left: dict[int, int] = {}  # per dispenser cell, when plates_per_agent is set
         self._chopped = [0] * N_INGREDIENTS  # chopped ingredients in the world, per ingredient
         self._base = _STATIC.copy()  # static + item layers; agent layers stay zero here
         # The last GI_HISTORY world snapshots with the agents' positions, for the GI view.
@@ -361,6 +370,8 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
             "delivery_reward": self.delivery_reward,
             "time_penalty": self.time_penalty,
         }
+        if self.plates_per_agent is not None:  # only when set: stores declared without it match
+            options["plates_per_agent"] = self.plates_per_agent
         if self._goals_option is not None:
             goals = self._goals_option
             options["goals"] = dict(goals) if isinstance(goals, Mapping) else list(goals)
@@ -514,6 +525,10 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         self._completed = [False] * n
         self._content = [None] * CELLS
         self._plates = []
+        if self.plates_per_agent is not None:  # agent_0 is the left room's, the others the right's
+            right = n - 1
+            self._plates_left = {c: self.plates_per_agent * (1 if c // HEIGHT <= 3 else right)
+                                 for c in _DISPENSERS}
         self._chopped = [0] * N_INGREDIENTS
         self._base[:] = _STATIC
         if items is None:
@@ -722,6 +737,10 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         if station == DISPENSER:
             if hand is not None:
                 return False
+            if self.plates_per_agent is not None:
+                if not self._plates_left[cell]:
+                    return False
+                self._plates_left[cell] -= 1
             plate = Plate()
             self._plates.append(plate)
             self._hand[i] = plate

@@ -571,3 +571,37 @@ def test_pettingzoo_conformance(n_agents: int) -> None:
         warnings.filterwarnings("ignore", message="unknown reset option")
         parallel_api_test(kitchen(n_agents=n_agents, scenario="interaction"), num_cycles=1000)
     parallel_seed_test(lambda: kitchen(n_agents=n_agents), num_cycles=500)
+
+
+def test_a_dispenser_can_hold_a_fixed_number_of_plates_per_agent_of_its_room() -> None:
+    def plates_taken(env: CookingEnv) -> int:
+        """Take a plate at (0, 3), leave it on a free counter next to the left room, again."""
+        start(env, positions={"agent_0": (1, 3)}, items=[])
+        for put_down in ((UP, LEFT, DOWN), (DOWN, LEFT, UP), (DOWN, DOWN, LEFT, UP, UP)):
+            env.step({"agent_0": LEFT})  # the dispenser
+            for action in put_down:  # to (0, 2), (0, 4), (0, 5) when holding a plate
+                env.step({"agent_0": action})
+        layout = env.layout()
+        return sum(name == "plate" for name, _ in layout["items"]) + (layout["holding"]["agent_0"] == "plate")
+
+    assert plates_taken(kitchen(n_agents=1)) == 3  # unlimited by default
+    env = kitchen(n_agents=1, plates_per_agent=1)
+    assert plates_taken(env) == 1
+    assert plates_taken(env) == 1  # the stock is per episode
+    assert plates_taken(kitchen(n_agents=1, plates_per_agent=2)) == 2
+    assert env.spec().options["plates_per_agent"] == 1
+    assert "plates_per_agent" not in kitchen(n_agents=1).spec().options
+    # The right room's dispenser serves its three agents: three plates, then none.
+    env = kitchen(n_agents=4, plates_per_agent=1)
+    start(env, positions={"agent_0": (1, 3), "agent_1": (7, 3), "agent_2": (4, 1), "agent_3": (4, 5)},
+          items=[])
+    still = {"agent_0": STAY, "agent_2": STAY, "agent_3": STAY}
+    # From (7, 3): a plate from (8, 3), then onto (8, 2), the board (8, 4), (8, 5), and once more.
+    for put_down in ((UP, RIGHT, DOWN), (DOWN, RIGHT, UP), (DOWN, DOWN, RIGHT, UP, UP), ()):
+        for action in (RIGHT, *put_down):
+            env.step({**still, "agent_1": action})
+    layout = env.layout()
+    assert sum(name == "plate" for name, _ in layout["items"]) == 3
+    assert layout["holding"]["agent_1"] is None  # the fourth ask found the dispenser empty
+    with pytest.raises(ValueError, match="plates_per_agent"):
+        kitchen(n_agents=1, plates_per_agent=0)
