@@ -229,9 +229,12 @@ def test_an_env_revision_from_2_on_is_part_of_every_fingerprint(monkeypatch: pyt
     monkeypatch.setattr(cooking, "REVISION", 1)
     before = {j.id: j.fingerprint for j in load_plan(plan).jobs}
     assert cooking.REVISION == 1 and all(now[k] != before[k] for k in now)
-    # Revision 1 keeps the fingerprints from before revisions existed: this one named the
-    # bread_banana task run's checkpoint file in the fourth session.
-    assert before["task/bread_banana/seed0"].startswith("cc7ec3e47fcc1475")
+    # An env at revision 1 (particle) keeps the fingerprints from before revisions existed: these
+    # are the tiny plan's as computed by the code of 8b5586f.
+    assert {j.id: j.fingerprint for j in load_plan(TINY).jobs} == {
+        "task/a0/seed0": "99da8f4b1b7f2ee2", "task/e4/seed0": "1161aa97370a5727",
+        "goal_inference/seed0": "d287a66ca20c6628", "interaction/a0/seed0": "4e06c5ce4f4a7c3e",
+        "joint/e4+a0/seed0": "f18e738aabaef261"}
 
 
 def test_goal_episodes_override_one_goals_budget_and_only_its_fingerprint() -> None:
