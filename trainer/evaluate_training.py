@@ -43,7 +43,7 @@ def _network(store: PolicyStore, ref: str) -> FastNetwork:
     return FastNetwork(loaded.spec, loaded.tensors)
 
 
-def _run_episodes(view: SingleAgentView, act: Callable[[np.ndarray], int], episodes: int) -> dict[str, float]:
+def _run_episodes(view: SingleAgentView, act: Callable[[np.ndarray], int], episodes: int) -> dict[str, Any]:
     """Completion rate, mean return and mean length of ``episodes`` episodes of ``view``; where the
     env reports sub-goals (cooking), how many episodes ended with how many of them done."""
     returns, completed, lengths = [], [], []
@@ -62,9 +62,10 @@ def _run_episodes(view: SingleAgentView, act: Callable[[np.ndarray], int], episo
         lengths.append(steps)
         if "subgoals_done" in info:
             ends[str(info["subgoals_done"])] = ends.get(str(info["subgoals_done"]), 0) + 1
-    out = {"completion_rate": float(np.mean(completed)), "mean_return": float(np.mean(returns)),
-           "return_se": float(np.std(returns, ddof=1) / np.sqrt(episodes)) if episodes > 1 else 0.0,
-           "mean_length": float(np.mean(lengths))}
+    out: dict[str, Any] = {
+        "completion_rate": float(np.mean(completed)), "mean_return": float(np.mean(returns)),
+        "return_se": float(np.std(returns, ddof=1) / np.sqrt(episodes)) if episodes > 1 else 0.0,
+        "mean_length": float(np.mean(lengths))}
     if ends:
         out["subgoals_at_end"] = dict(sorted(ends.items(), key=lambda kv: int(kv[0])))
     return out
