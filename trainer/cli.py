@@ -135,7 +135,8 @@ def train_plan(
         "store or selected too."),
     dry_run: bool = typer.Option(
         False, "--dry-run", help="Only say which jobs are in the store, which would run and which "
-        "wait for an input that nothing provides; train nothing."),
+        "wait for an input that nothing provides, and where each job with a save in the "
+        "checkpoint directory resumes; train nothing."),
     checkpoint_dir: Path | None = typer.Option(
         None, "--checkpoint-dir", help="Where PPO jobs (task, interaction, joint) save their state, so "
         "that a job stopped mid-way resumes from its last save (default: <out>/checkpoints)."),
