@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from policy_store.entities import JOINT_GOAL_SEPARATOR
+from policy_store.errors import StoreError
 from policy_store.networks import parse_spec
 from policy_store.store import PolicyStore
 from service.schema import ActRequest, ActResponse, OtherAgent
@@ -63,6 +64,43 @@ class Scenario:
             if len(combo) != self.n_agents:
                 raise ValueError(f"goal combination {combo} names {len(combo)} goals for "
                                  f"{self.n_agents} agents")
+
+
+STAGE_OPTIONS = frozenset({"n_agents", "goals", "scenario"})
+"""Env options that say which episode is played (who is present, with what goals, in which layout)
+rather than what world it is played in: a scenario sets them itself, whatever training used."""
+
+
+def trained_world(store: PolicyStore, scenario: Scenario, alias: str = "production") -> Scenario:
+    """``scenario`` in the world its task policies were trained in.
+
+    Every task policy records the env options it was trained with (``metadata.env_options``,
+    e.g. cooking's ``plates_per_agent``). Those that are not :data:`STAGE_OPTIONS` are added to the
+    scenario's own ``env_options``, which win. Task policies not in the store are passed over (the
+    evaluation names them when it loads them). Raises ``ValueError`` when two of them were trained
+    in different worlds and the scenario does not settle the option itself.
+    """
+    seen: dict[str, dict[str, Any]] = {}
+    for goal in sorted({g for combo in scenario.combinations for g in combo}):
+        try:
+            version = store.resolve(f"{scenario.env}/task/{goal}", alias)
+        except StoreError:  # missing or deprecated: reported where the evaluation loads it
+            continue
+        options = version.metadata.get("env_options")
+        seen[str(version.ref)] = {k: v for k, v in (options if isinstance(options, dict) else {}).items()
+                                  if k not in STAGE_OPTIONS}
+    world: dict[str, Any] = {}
+    for key in sorted({k for options in seen.values() for k in options} - set(scenario.env_options)):
+        values = {ref: options.get(key) for ref, options in seen.items()}
+        if len({json.dumps(v, sort_keys=True) for v in values.values()}) > 1:
+            told = ", ".join(f"{ref}: {v!r}" for ref, v in values.items())
+            raise ValueError(f"the task policies were trained with different {key!r} ({told}; None is "
+                             f"the env's default): set {key} in the scenario's env options")
+        world[key] = next(iter(values.values()))
+    if not world:
+        return scenario
+    return Scenario(scenario.env, scenario.n_agents, scenario.combinations,
+                    {**world, **scenario.env_options})
 
 
 @dataclass
@@ -143,6 +181,7 @@ def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] =
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; known: {', '.join(KNOWN_METHODS)}")
     step = step or in_process(store)
+    scenario = trained_world(store, scenario, alias)
     policies = _TaskPolicies(store, scenario.env, alias)
     results: list[EpisodeResult] = []
     total = len(methods) * len(seeds) * len(scenario.combinations) * episodes

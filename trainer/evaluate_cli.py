@@ -23,6 +23,9 @@ def evaluate_command(
     token: Annotated[str | None, typer.Option(envvar="COEXIST_TOKEN", help="An infer token.")] = None,
     alias: Annotated[str, typer.Option()] = "production",
     scenario: Annotated[str | None, typer.Option(help="cooking only: task | interaction (default).")] = None,
+    env_option: Annotated[list[str] | None, typer.Option(
+        "--env-option", "-o", help="KEY=VALUE (JSON value), repeatable: an env option for every "
+        "episode. Unset, the options the task policies were trained with apply.")] = None,
     out: Annotated[Path, typer.Option(help="Where results.json, the figures and report.md go.")
                    ] = Path("runs/evaluate"),
     database_url: Annotated[str | None, typer.Option(envvar="COEXIST_DATABASE_URL")] = None,
@@ -48,10 +51,17 @@ def evaluate_command(
     if env == "cooking":
         options["scenario"] = scenario or "interaction"
     try:
+        options |= _env_options(env_option or [])
         sc = ev.Scenario(env, agents, tuple(tuple(c.split(",")) for c in combination), options)
         store = PolicyStore.open(database_url, artifact_root)
     except (ValueError, StoreError) as exc:
         typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    try:
+        sc = ev.trained_world(store, sc, alias)
+    except ValueError as exc:
+        store.close()
+        typer.echo(f"error: {exc} (here: --env-option KEY=VALUE)", err=True)
         raise typer.Exit(2) from None
     if via == "inprocess":
         step = ev.in_process(store)
@@ -100,3 +110,19 @@ def results_command(
         raise typer.Exit(1) from None
     held = sum(f.holds is True for f in findings)
     typer.echo(f"{held} of {len(findings)} findings reproduced; report in {out}")
+
+
+def _env_options(pairs: list[str]) -> dict[str, object]:
+    """``--env-option KEY=VALUE`` pairs; a VALUE that is not JSON is taken as a string."""
+    import json
+
+    options: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--env-option takes KEY=VALUE, got {pair!r}")
+        try:
+            options[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            options[key.strip()] = raw
+    return options

@@ -19,7 +19,7 @@ from typing import Any
 from policy_store.entities import JOINT_GOAL_SEPARATOR
 from policy_store.store import PolicyStore
 from policy_store.zoo import import_zoo
-from trainer.evaluate import METHODS, Scenario, evaluate, write_report
+from trainer.evaluate import METHODS, Scenario, evaluate, trained_world, write_report
 
 # Goal combinations per (environment, agents): agent_0 (the focal agent) first. Cooking's left room
 # cooks the first three recipes, its right room the other four (ENVIRONMENTS.md).
@@ -201,7 +201,7 @@ def gpl_section(store: PolicyStore, figures_dir: Path, out_dir: Path, *, episode
         return heading + "Not evaluated: the zoo has no GPL policy.\n", []
     beside = [m for m in _available(store, env, combo) if m in GPL_BESIDE]
     methods = ["gpl", *beside]
-    scenario = Scenario(env, agents, (combo,))
+    scenario = trained_world(store, Scenario(env, agents, (combo,)))
     results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
     target = figures_dir / f"{env}-{agents}-gpl"
     summary = write_report(target, scenario, results, title=f"{env}, {agents} agents: GPL")
@@ -259,7 +259,7 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
                 continue
             methods = [m for m in METHODS if all(m in ms for _, ms in runnable)]
             options: dict[str, Any] = {"scenario": "interaction"} if env == "cooking" else {}
-            scenario = Scenario(env, agents, tuple(c for c, _ in runnable), options)
+            scenario = trained_world(store, Scenario(env, agents, tuple(c for c, _ in runnable), options))
             results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
             target = figures_dir / f"{env}-{agents}"
             summary = write_report(target, scenario, results)
@@ -273,7 +273,7 @@ def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...]
             if "joint" not in methods and joint_combos and any(f.claim == JOINT_CLAIM for f in found):
                 # A joint learner serves only the combination it was trained for: compare it with
                 # blending on that combination alone rather than leave the claim unmeasured.
-                sub = Scenario(env, agents, joint_combos, options)
+                sub = Scenario(env, agents, joint_combos, scenario.env_options)
                 sub_target = figures_dir / f"{env}-{agents}-joint"
                 sub_summary = write_report(sub_target, sub, evaluate(
                     store, sub, methods=["entropy", "joint"], episodes=episodes, seeds=seeds))

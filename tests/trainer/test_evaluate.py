@@ -3,6 +3,7 @@ the same numbers in process and over REST."""
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,12 +18,22 @@ from policy_store.store import PolicyStore
 from service.cli import app
 from service.process import free_port, spawn_serve, stop, wait_ready
 from trainer import envs
-from trainer.evaluate import METHODS, Scenario, evaluate, mean_ci, over_rest, summarize, write_report
+from trainer.evaluate import (
+    METHODS,
+    Scenario,
+    evaluate,
+    mean_ci,
+    over_rest,
+    summarize,
+    trained_world,
+    write_report,
+)
 
 GOALS = ("a0", "e4")
 
 
-def _register(store: PolicyStore, kind: str, goal: str, seed: int) -> None:
+def _register(store: PolicyStore, kind: str, goal: str, seed: int,
+              metadata: dict[str, object] | None = None) -> None:
     shapes = envs.make("particle").spec().observation_shapes
     view = {"task": "task", "joint": "task", "interaction": "interaction",
             "goal_inference": "goal_inference"}[kind]
@@ -31,7 +42,7 @@ def _register(store: PolicyStore, kind: str, goal: str, seed: int) -> None:
     for name in tensors:  # larger weights: decisive, distinct policies (random init is near uniform)
         tensors[name] = tensors[name] * 4.0
     store.register("particle", kind, goal, encode_safetensors(tensors), spec, actor="t",
-                   aliases=["production"])
+                   aliases=["production"], metadata=metadata)
 
 
 @pytest.fixture
@@ -121,3 +132,44 @@ def test_cli(particle_store: PolicyStore, tmp_path: Path, monkeypatch: pytest.Mo
     unknown = runner.invoke(app, ["evaluate", "particle", "-c", "a0,e4", "--methods", "magic",
                                   "--out", str(tmp_path / "x")])
     assert unknown.exit_code == 1 and "unknown method" in unknown.output
+
+
+def _retrain(store: PolicyStore, goal: str, seed: int, options: dict[str, object]) -> None:
+    """A new production task policy for ``goal`` that says it was trained with ``options``."""
+    _register(store, "task", goal, seed, metadata={"env_options": options})
+
+
+def test_episodes_are_played_in_the_world_the_task_policies_were_trained_in(
+        particle_store: PolicyStore) -> None:
+    for goal in GOALS:
+        _retrain(particle_store, goal, 50, {"n_agents": 1, "max_steps": 7})
+    bare = Scenario("particle", 2, (("a0", "e4"),))
+    world = trained_world(particle_store, bare)
+    assert world.env_options == {"max_steps": 7}  # n_agents is the scenario's, not training's
+    results = evaluate(particle_store, bare, methods=("task",), episodes=2, seeds=(0,))
+    assert [r.steps for r in results] == [7, 7]
+    told = evaluate(particle_store, SCENARIO, methods=("task",), episodes=2, seeds=(0,))
+    assert [r.steps for r in told] == [12, 12]  # the scenario's own options win
+
+
+def test_task_policies_from_different_worlds_must_be_settled(
+        particle_store: PolicyStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _retrain(particle_store, "a0", 50, {"max_steps": 7})
+    _retrain(particle_store, "e4", 51, {"max_steps": 9})
+    with pytest.raises(ValueError, match=r"different 'max_steps' \(particle/task/a0@2: 7, "
+                                         r"particle/task/e4@2: 9"):
+        trained_world(particle_store, Scenario("particle", 2, (("a0", "e4"),)))
+    monkeypatch.setenv("COEXIST_DATABASE_URL", particle_store.url)
+    monkeypatch.setenv("COEXIST_ARTIFACT_ROOT", particle_store.artifacts.describe())
+    runner = CliRunner()
+    args = ["evaluate", "particle", "-c", "a0,e4", "--episodes", "1", "--seeds", "0",
+            "--methods", "task", "--out", str(tmp_path / "cli")]
+    unsettled = runner.invoke(app, args)
+    assert unsettled.exit_code == 2 and "set max_steps in the scenario" in unsettled.output
+    settled = runner.invoke(app, [*args, "--env-option", "max_steps=5"])
+    assert settled.exit_code == 0, settled.output
+    payload = json.loads((tmp_path / "cli" / "results.json").read_text())
+    assert payload["scenario"]["env_options"] == {"max_steps": 5}
+    assert [e["steps"] for e in payload["episodes"]] == [5]
+    bad = runner.invoke(app, [*args, "--env-option", "max_steps"])
+    assert bad.exit_code == 2 and "KEY=VALUE" in bad.output
