@@ -96,6 +96,18 @@ def _human_actor(env: Any) -> Any:
     return PolicyActor(FastNetwork(loaded.spec, loaded.tensors), np.random.default_rng(0))
 
 
+def _trained_world(options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` and the kitchen the zoo's task policies were trained in (e.g. plates per agent)."""
+    from policy_store.store import PolicyStore
+    from trainer.evaluate import trained_options
+
+    store = PolicyStore.open()
+    try:
+        return trained_options(store, "cooking", options["goals"], given=options)
+    finally:
+        store.close()
+
+
 def _serve_and_call(cooking: dict[str, Any]) -> None:
     """Register what one blended step needs, start `coexist serve`, and step an episode through it."""
     from policy_store.store import PolicyStore
@@ -128,8 +140,8 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
             wait_ready(base, server)
         except RuntimeError as exc:
             raise SystemExit(f"demo: the service did not start: {exc}") from None
-        env = envs.make("cooking", n_agents=2, goals=[ROBOT_GOAL, HUMAN_GOAL],
-                        scenario="interaction", render_mode="ansi")
+        env = envs.make("cooking", **_trained_world({"n_agents": 2, "goals": [ROBOT_GOAL, HUMAN_GOAL],
+                                                     "scenario": "interaction", "render_mode": "ansi"}))
         env.reset(seed=3)
         human = _human_actor(env)
         print(f"\n$ POST {base}/v1/act, every step of a cooking episode: the robot (0, left room, "

@@ -71,36 +71,45 @@ STAGE_OPTIONS = frozenset({"n_agents", "goals", "scenario"})
 rather than what world it is played in: a scenario sets them itself, whatever training used."""
 
 
-def trained_world(store: PolicyStore, scenario: Scenario, alias: str = "production") -> Scenario:
-    """``scenario`` in the world its task policies were trained in.
+def trained_options(store: PolicyStore, env: str, goals: Sequence[str], alias: str = "production",
+                    given: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``given`` env options, completed with the world the task policies of ``goals`` were trained in.
 
     Every task policy records the env options it was trained with (``metadata.env_options``,
-    e.g. cooking's ``plates_per_agent``). Those that are not :data:`STAGE_OPTIONS` are added to the
-    scenario's own ``env_options``, which win. Task policies not in the store are passed over (the
-    evaluation names them when it loads them). Raises ``ValueError`` when two of them were trained
-    in different worlds and the scenario does not settle the option itself.
+    e.g. cooking's ``plates_per_agent``). Those that are not :data:`STAGE_OPTIONS` and that
+    ``given`` does not set are added. Task policies not in the store are passed over (whoever
+    loads them names them). Raises ``ValueError`` when two of them were trained with different
+    values of an option that ``given`` does not settle.
     """
+    given = dict(given or {})
     seen: dict[str, dict[str, Any]] = {}
-    for goal in sorted({g for combo in scenario.combinations for g in combo}):
+    for goal in sorted(set(goals)):
         try:
-            version = store.resolve(f"{scenario.env}/task/{goal}", alias)
-        except StoreError:  # missing or deprecated: reported where the evaluation loads it
+            version = store.resolve(f"{env}/task/{goal}", alias)
+        except StoreError:  # missing or deprecated: reported where it is loaded
             continue
         options = version.metadata.get("env_options")
         seen[str(version.ref)] = {k: v for k, v in (options if isinstance(options, dict) else {}).items()
                                   if k not in STAGE_OPTIONS}
     world: dict[str, Any] = {}
-    for key in sorted({k for options in seen.values() for k in options} - set(scenario.env_options)):
+    for key in sorted({k for options in seen.values() for k in options} - set(given)):
         values = {ref: options.get(key) for ref, options in seen.items()}
         if len({json.dumps(v, sort_keys=True) for v in values.values()}) > 1:
             told = ", ".join(f"{ref}: {v!r}" for ref, v in values.items())
             raise ValueError(f"the task policies were trained with different {key!r} ({told}; None is "
                              f"the env's default): set {key} in the scenario's env options")
         world[key] = next(iter(values.values()))
-    if not world:
+    return world | given
+
+
+def trained_world(store: PolicyStore, scenario: Scenario, alias: str = "production") -> Scenario:
+    """``scenario`` played in the world its task policies were trained in (:func:`trained_options`;
+    the scenario's own ``env_options`` win)."""
+    goals = [g for combo in scenario.combinations for g in combo]
+    options = trained_options(store, scenario.env, goals, alias, scenario.env_options)
+    if options == scenario.env_options:
         return scenario
-    return Scenario(scenario.env, scenario.n_agents, scenario.combinations,
-                    {**world, **scenario.env_options})
+    return Scenario(scenario.env, scenario.n_agents, scenario.combinations, options)
 
 
 @dataclass

@@ -100,10 +100,14 @@ class LiveEpisodes:
         if not self._has_task_policy(env_name, goals[0]):
             raise NotFoundError(f"no {self.engine.settings.default_alias!r} task policy for agent_0's goal "
                                 f"{goals[0]!r} in {env_name}: register one, or pick another goal", "goals")
+        from trainer.evaluate import trained_options
+
         options: dict[str, Any] = {"n_agents": n_agents, "goals": goals, "render_mode": "rgb_array"}
         if env_name == "cooking" and n_agents > 1:
             options["scenario"] = "interaction"
-        try:
+        try:  # in the world the task policies were trained in (cooking: plates per agent)
+            options = trained_options(self.engine.store, env_name, goals,
+                                      self.engine.settings.default_alias, options)
             env = envs.make(env_name, **options)
             env.reset(seed=seed)
         except ValueError as exc:

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
+from policy_store.artifacts import encode_safetensors
 from policy_store.store import PolicyStore
 from service.engine import Engine
 from service.rest.app import create_app
@@ -182,3 +183,23 @@ def test_console_settings_come_from_the_environment(monkeypatch: pytest.MonkeyPa
     monkeypatch.setenv("COEXIST_CONSOLE_LIVE_EPISODES", "0")
     with pytest.raises(ValueError, match="console_live_episodes"):
         ConsoleSettings()
+
+
+def test_a_live_episode_is_played_in_the_kitchen_its_task_policy_was_trained_in(tmp_path: Path) -> None:
+    st = PolicyStore.open(f"sqlite:///{tmp_path / 's.sqlite'}", str(tmp_path / "art"), check_schema=False)
+    st.upgrade()
+    register_cooking(st)
+    live = LiveEpisodes(Engine(st), capacity=2, idle_s=60)
+    try:
+        before, _ = live.create("cooking", 1, "task", ["cucumber_onion"], 0)
+        assert "plates_per_agent" not in before.env.spec().options  # trained with the env's defaults
+        latest = st.resolve("cooking/task/cucumber_onion", "production")
+        loaded = st.load(latest.ref)
+        st.register("cooking", "task", "cucumber_onion", encode_safetensors(loaded.tensors), latest.spec,
+                    actor="t", aliases=["production"],
+                    metadata={"env_options": {"n_agents": 1, "plates_per_agent": 1}})
+        after, _ = live.create("cooking", 1, "task", ["cucumber_onion"], 0)
+        assert after.env.spec().options["plates_per_agent"] == 1
+        assert after.env.spec().options["n_agents"] == 1
+    finally:
+        st.close()
