@@ -88,13 +88,14 @@ def render_env(
         )
 
 
-def parse_options(pairs: list[str]) -> dict[str, Any]:
-    """``["max_steps=20", "goals=[\\"a0\\"]"]`` → ``{"max_steps": 20, "goals": ["a0"]}``."""
+def parse_options(pairs: list[str], flag: str = "--option") -> dict[str, Any]:
+    """``["max_steps=20", "goals=[\\"a0\\"]"]`` → ``{"max_steps": 20, "goals": ["a0"]}``; a VALUE
+    that is not JSON is taken as a string."""
     options: dict[str, Any] = {}
     for pair in pairs:
         key, sep, raw = pair.partition("=")
         if not sep or not key.strip():
-            raise ValueError(f"bad --option {pair!r}: expected KEY=VALUE")
+            raise ValueError(f"bad {flag} {pair!r}: expected KEY=VALUE")
         try:
             value: Any = json.loads(raw)
         except json.JSONDecodeError:

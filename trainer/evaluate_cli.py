@@ -38,6 +38,7 @@ def evaluate_command(
     from policy_store.store import PolicyStore
     from service.client import ServiceCallError
     from trainer import evaluate as ev
+    from trainer.cli import parse_options
 
     if not combination:
         typer.echo("error: give at least one --combination (e.g. -c a0,e4)", err=True)
@@ -51,7 +52,7 @@ def evaluate_command(
     if env == "cooking":
         options["scenario"] = scenario or "interaction"
     try:
-        options |= _env_options(env_option or [])
+        options |= parse_options(env_option or [], "--env-option")
         sc = ev.Scenario(env, agents, tuple(tuple(c.split(",")) for c in combination), options)
         store = PolicyStore.open(database_url, artifact_root)
     except (ValueError, StoreError) as exc:
@@ -111,18 +112,3 @@ def results_command(
     held = sum(f.holds is True for f in findings)
     typer.echo(f"{held} of {len(findings)} findings reproduced; report in {out}")
 
-
-def _env_options(pairs: list[str]) -> dict[str, object]:
-    """``--env-option KEY=VALUE`` pairs; a VALUE that is not JSON is taken as a string."""
-    import json
-
-    options: dict[str, object] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"--env-option takes KEY=VALUE, got {pair!r}")
-        try:
-            options[key.strip()] = json.loads(raw)
-        except json.JSONDecodeError:
-            options[key.strip()] = raw
-    return options
