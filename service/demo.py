@@ -96,18 +96,6 @@ def _human_actor(env: Any) -> Any:
     return PolicyActor(FastNetwork(loaded.spec, loaded.tensors), np.random.default_rng(0))
 
 
-def _trained_world(options: dict[str, Any]) -> dict[str, Any]:
-    """``options`` and the kitchen the zoo's task policies were trained in (e.g. plates per agent)."""
-    from policy_store.store import PolicyStore
-    from trainer.evaluate import trained_options
-
-    store = PolicyStore.open()
-    try:
-        return trained_options(store, "cooking", options["goals"], given=options)
-    finally:
-        store.close()
-
-
 def _serve_and_call(cooking: dict[str, Any]) -> None:
     """Register what one blended step needs, start `coexist serve`, and step an episode through it."""
     from policy_store.store import PolicyStore
@@ -116,6 +104,7 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
     from service.process import free_port, spawn_serve, stop, wait_ready
     from service.schema import OtherAgent
     from trainer import envs
+    from trainer.evaluate import trained_options
 
     right_goals = ["bread_tomato", "bread_carrot", "bread_banana", "bread_pepper"]
     print("\n# the service: a task policy for the robot (left room), interaction policies for the four "
@@ -131,6 +120,10 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
         spec = json.loads(Path(args[3]).read_text())
         store.register("cooking", kind, goal, Path(args[1]).read_bytes(), spec, actor="demo-operator",
                        aliases=["production"])
+    # The episode is played in the kitchen the task policies were trained in (e.g. plates per agent).
+    world = trained_options(store, "cooking", [ROBOT_GOAL, HUMAN_GOAL],
+                            given={"n_agents": 2, "goals": [ROBOT_GOAL, HUMAN_GOAL],
+                                   "scenario": "interaction", "render_mode": "ansi"})
     store.close()
     port, grpc = free_port(8000), free_port(50051)
     server = spawn_serve(port, grpc)
@@ -140,8 +133,7 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
             wait_ready(base, server)
         except RuntimeError as exc:
             raise SystemExit(f"demo: the service did not start: {exc}") from None
-        env = envs.make("cooking", **_trained_world({"n_agents": 2, "goals": [ROBOT_GOAL, HUMAN_GOAL],
-                                                     "scenario": "interaction", "render_mode": "ansi"}))
+        env = envs.make("cooking", **world)
         env.reset(seed=3)
         human = _human_actor(env)
         print(f"\n$ POST {base}/v1/act, every step of a cooking episode: the robot (0, left room, "

@@ -111,4 +111,3 @@ def results_command(
         raise typer.Exit(1) from None
     held = sum(f.holds is True for f in findings)
     typer.echo(f"{held} of {len(findings)} findings reproduced; report in {out}")
-
