@@ -4,7 +4,8 @@ Not the batch-evaluation client (that is ``coexist evaluate``, another piece of 
 plan's versions from the store — the same ones a rerun of the plan would skip to — and measures
 
 - **task policies**: completion rate and mean return in single-agent episodes (the task view the
-  policy was trained on), actions sampled as the blend uses them, and with the most probable action;
+  policy was trained on), actions sampled as the blend uses them, and with the most probable action,
+  and the mean task weight w_t entropy blending would give the policy along those episodes;
 - **goal inference**: the accuracy by tenth of normalised episode time kept with the model;
 - **interaction policies**: the partner's completion rate and return when ``agent_0`` runs the
   interaction policy for the partner's goal, against the same episodes (same seeds, same partner
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from policy_store.store import PolicyStore
+from service.blending import log_softmax, normalized_entropy
 from trainer.fast import FastNetwork, PolicyActor
 from trainer.jobs import JobSpec
 from trainer.plan import Plan, find_existing, load_plan
@@ -72,13 +74,22 @@ def _run_episodes(view: SingleAgentView, act: Callable[[np.ndarray], int], episo
 
 
 def evaluate_task(store: PolicyStore, job: JobSpec, ref: str, episodes: int) -> dict[str, Any]:
-    """A task policy alone in its task view: sampled and most-probable actions."""
+    """A task policy alone in its task view: sampled and most-probable actions. With each, the
+    mean task weight w_t = 1 − H(π_t)/log|A| that entropy blending would give it along those
+    episodes (``mean_task_weight``): near 1, the interaction policies get little of a step."""
     policy = _network(store, ref)
     out: dict[str, Any] = {"ref": ref}
     for mode, greedy in (("sampled", False), ("greedy", True)):
         view, _ = task_view(job.env, job.goal, job.env_options)
         actor = PolicyActor(policy, np.random.default_rng([job.seed, 7]), greedy=greedy)
-        out[mode] = _run_episodes(view, actor, episodes)
+        weights: list[float] = []
+
+        def act(obs: np.ndarray, actor: PolicyActor = actor, weights: list[float] = weights) -> int:
+            weights.append(1.0 - float(normalized_entropy(log_softmax(policy.logits(obs)))))
+            return actor(obs)
+
+        out[mode] = _run_episodes(view, act, episodes)
+        out[mode]["mean_task_weight"] = round(float(np.mean(weights)), 4)
     return out
 
 

@@ -78,3 +78,38 @@ def test_cooking_episodes_report_how_far_they_got() -> None:
     assert sum(ends.values()) == 12 and all(0 <= int(k) <= 5 for k in ends)
     assert result["completion_rate"] == ends.get("5", 0) / 12  # 5 = four nodes and the delivery
     assert len(ends) > 1  # random play ends at different stages
+
+
+def test_the_task_weight_blending_would_give_is_measured_along_the_policys_own_episodes(
+        tmp_path: Path) -> None:
+    import numpy as np
+
+    from policy_store.artifacts import encode_safetensors
+    from policy_store.networks import init_tensors, paper_spec, parse_spec
+    from trainer import envs
+    from trainer.evaluate_training import _network, _run_episodes, evaluate_task
+    from trainer.fast import PolicyActor
+    from trainer.views import task_view
+
+    store = PolicyStore.open(f"sqlite:///{tmp_path}/s.sqlite", str(tmp_path / "art"), check_schema=False)
+    store.upgrade()
+    spec_env = envs.make("particle").spec()
+    store.register_environment(spec_env.name, {k: list(v) for k, v in spec_env.observation_shapes.items()},
+                               spec_env.action_count, spec_env.goals, spec_env.options, actor="t")
+    spec = paper_spec("task", spec_env.observation_shapes["task"], action_count=5, goal_count=35,
+                      conv=False, hidden=(16,))
+    tensors = init_tensors(parse_spec(spec), 3)
+    uniform = {k: v * 0.0 for k, v in tensors.items()}  # all-zero logits: H = log|A|, w_t = 0
+    decisive = {k: v * 8.0 for k, v in tensors.items()}
+    job = load_plan(TINY).job("task/a0/seed0")
+    refs = [str(store.register("particle", "task", "a0", encode_safetensors(t), spec, actor="t").ref)
+            for t in (uniform, decisive)]
+    flat, sure = (evaluate_task(store, job, ref, 3) for ref in refs)
+    assert flat["sampled"]["mean_task_weight"] == flat["greedy"]["mean_task_weight"] == 0.0
+    assert sure["sampled"]["mean_task_weight"] > 0.3
+    # Measuring the weight does not change the episodes: the same figures as the actor alone.
+    view, _ = task_view(job.env, job.goal, job.env_options)
+    actor = PolicyActor(_network(store, refs[1]), np.random.default_rng([job.seed, 7]))
+    alone = _run_episodes(view, actor, 3)
+    assert {k: v for k, v in sure["sampled"].items() if k != "mean_task_weight"} == alone
+    store.close()
