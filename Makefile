@@ -2,23 +2,38 @@
 PY      ?= python3.11
 VENV    ?= .venv
 BIN     := $(VENV)/bin
-STAMP   := $(VENV)/.installed
 PYTEST_ARGS ?=
+# Every package of every extra at an exact version, transitive ones included (`make lock`).
+LOCK    := requirements.lock.txt
+PIP     := $(BIN)/python -m pip --no-input
+# Extras by role (pyproject.toml): the demo serves and plays episodes; the suite needs everything.
+EXTRAS_all  := serve,train,postgres,distributed,dev
+EXTRAS_demo := serve,train
 
-.PHONY: install demo test bench lint proto clean fuzz browser
+.PHONY: install demo test bench lint lock proto clean fuzz browser
 
-install: $(STAMP)
+install: $(VENV)/.installed-all
 
-# Re-runs only when the project's dependencies change; `make install` twice does nothing the second time.
-$(STAMP): pyproject.toml
+# Re-runs only when the dependencies or the lock change; `make install` twice does nothing the
+# second time. Every package comes from the lock (-c); the venv's own pip is used as it is.
+$(VENV)/.installed-%: pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	# torch first and pinned: the CPU build of 2.13.0 is a local file; nothing else may pull another.
-	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev,postgres,distributed]'
-	touch $(STAMP)
+	# torch first and alone: pip then takes the CPU build of 2.13.0 (a local file here); resolved
+	# together with the rest, another build of it could be pulled.
+	$(PIP) install --quiet -c $(LOCK) torch==2.13.0
+	$(PIP) install --quiet -c $(LOCK) -e '.[$(EXTRAS_$*)]'
+	touch $@
 
-demo: install
+# Re-resolves every extra against the registry and rewrites the lock; the suite's tests/test_lock.py
+# fails while pyproject.toml and the lock disagree. uv is the dev extra's, at its locked version.
+lock:
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(PIP) install --quiet -c $(LOCK) uv
+	$(BIN)/uv pip compile pyproject.toml --all-extras --python-version 3.11 \
+		--python-platform x86_64-manylinux_2_28 --native-tls --quiet \
+		--custom-compile-command 'make lock' -o $(LOCK)
+
+demo: $(VENV)/.installed-demo
 	$(BIN)/python -m service.demo
 
 test: install browser

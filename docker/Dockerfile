@@ -1,9 +1,9 @@
 # syntax=docker/dockerfile:1
-# coexist: one image for the service (`coexist serve`, the default), the migration job
-# (`coexist store upgrade`) and the trainer (`coexist train PLAN`).
+# coexist: the serving image (`coexist serve`, the default, and the migration job `coexist store
+# upgrade`), with the serve and postgres extras only; the same file builds a training image.
 #
 #   docker build -f docker/Dockerfile -t coexist:latest .
-#   docker build -f docker/Dockerfile --build-arg COEXIST_EXTRAS=postgres,distributed -t coexist:ray .
+#   docker build -f docker/Dockerfile --build-arg COEXIST_EXTRAS=serve,train,postgres,distributed -t coexist:ray .
 #
 # Built from the repository root. No configuration is baked in: everything comes from COEXIST_*
 # variables and secrets at run time (see docs/deploying.md).
@@ -17,13 +17,13 @@ FROM ${PYTHON_IMAGE} AS build
 # through its configured find-links; docker/build-steps.sh then installs it offline with
 # COEXIST_TORCH_INDEX unset, which is how tests/deploy/test_docker_files.py runs these same steps.
 ARG COEXIST_TORCH_INDEX=https://download.pytorch.org/whl/cpu
-ARG COEXIST_EXTRAS=postgres
+ARG COEXIST_EXTRAS=serve,postgres
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
 RUN apt-get update \
  && apt-get install -y --no-install-recommends build-essential \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md requirements.lock.txt ./
 COPY policy_store ./policy_store
 COPY service ./service
 COPY trainer ./trainer

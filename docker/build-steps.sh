@@ -6,7 +6,8 @@
 #
 #   build-steps.sh VENV SOURCE_DIR
 #
-# COEXIST_EXTRAS   extras to install (default: postgres; add ",distributed" for a Ray image)
+# COEXIST_EXTRAS   extras to install (default: serve,postgres, a serving replica; a training
+#                  image adds train, and distributed for Ray: serve,train,postgres,distributed)
 # COEXIST_TORCH_INDEX
 #                  a wheel index holding the CPU build of torch. On a normal build host (the
 #                  Dockerfile) this is the PyTorch CPU wheel index; on this project's machines the
@@ -17,21 +18,23 @@ set -eu
 
 VENV=${1:?usage: build-steps.sh VENV SOURCE_DIR}
 SOURCE=${2:?usage: build-steps.sh VENV SOURCE_DIR}
-EXTRAS=${COEXIST_EXTRAS:-postgres}
+EXTRAS=${COEXIST_EXTRAS:-serve,postgres}
 PYTHON=${PYTHON:-python3.11}
 
 "$PYTHON" -m venv "$VENV"
+# Every package at the version requirements.lock.txt pins; the venv's own pip is used as it is.
+LOCK="$SOURCE/requirements.lock.txt"
 PIP="$VENV/bin/python -m pip --no-input"
-$PIP install --quiet --upgrade pip
 
 # torch first and pinned, alone: any other resolution of it pulls a multi-GB CUDA build.
 if [ -n "${COEXIST_TORCH_INDEX:-}" ]; then
-  $PIP install --quiet --index-url "$COEXIST_TORCH_INDEX" torch==2.13.0
+  # its dependencies come from the ordinary index, at the lock's versions, with the project below
+  $PIP install --quiet --no-deps --index-url "$COEXIST_TORCH_INDEX" torch==2.13.0
 else
-  $PIP install --quiet torch==2.13.0
+  $PIP install --quiet -c "$LOCK" torch==2.13.0
 fi
 
 # The project itself, not editable: the environment must not point back at the source tree.
-$PIP install --quiet "$SOURCE[$EXTRAS]"
+$PIP install --quiet -c "$LOCK" "$SOURCE[$EXTRAS]"
 "$VENV/bin/python" -c "import torch, sys; assert torch.__version__.startswith('2.13.0'), torch.__version__"
 "$VENV/bin/coexist" --help >/dev/null

@@ -107,7 +107,7 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
       args:
-        COEXIST_EXTRAS: postgres,distributed
+        COEXIST_EXTRAS: serve,train,postgres,distributed
     entrypoint: ["coexist-entrypoint", "--", "ray"]
     command: ["start", "--head", "--port=6379", "--dashboard-host=0.0.0.0", "--block"]
     environment:

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from policy_store.entities import jsonable
+from policy_store.extras import missing_extra_message
 
 if TYPE_CHECKING:
     from policy_store.store import PolicyStore
@@ -139,6 +140,9 @@ def envs_register(
         for env_name in wanted:
             try:
                 decls.append(builtin.make(env_name).spec().as_dict())
+            except ModuleNotFoundError as exc:
+                message = missing_extra_message(exc)
+                _fail(f"{message}; or declare it with --from-json" if message else str(exc))
             except (ValueError, ImportError) as exc:
                 _fail(str(exc))
     with _store(database_url, artifact_root) as store:

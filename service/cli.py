@@ -80,7 +80,16 @@ def serve(
 
 def main() -> None:
     """Console-script entry point."""
-    app()
+    from policy_store.extras import missing_extra_message
+
+    try:
+        app()
+    except ModuleNotFoundError as exc:  # a command of a role whose extra this install lacks
+        message = missing_extra_message(exc)
+        if message is None:
+            raise
+        typer.echo(f"error: {message}", err=True)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

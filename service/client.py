@@ -12,15 +12,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from service.errors import ServiceCallError
 from service.schema import ActRequest, ActResponse, OtherAgent, OtherResult
-
-
-class ServiceCallError(Exception):
-    """The service refused a call: ``status`` (HTTP status or gRPC code name), ``field``."""
-
-    def __init__(self, status: int | str, message: str, field: str | None = None) -> None:
-        super().__init__(f"{status}: {message}")
-        self.status, self.message, self.field = status, message, field
 
 
 def _floats(values: Any) -> list[float]:

@@ -98,3 +98,15 @@ def from_store_error(exc: store_errors.StoreError, field: str | None = None) -> 
     if isinstance(exc, store_errors.ArtifactIntegrityError):
         return UnavailableError(f"policy artifact failed verification: {message}", field)
     return ServiceError(message, field)
+
+
+class ServiceCallError(Exception):
+    """A client's call the service refused: ``status`` (HTTP status or gRPC code name), ``field``.
+
+    Raised by the clients (``service.client``, ``service.grpc.client``); it lives here, beside the
+    server's errors, so that the ``coexist`` command can name it without the ``serve`` extra.
+    """
+
+    def __init__(self, status: int | str, message: str, field: str | None = None) -> None:
+        super().__init__(f"{status}: {message}")
+        self.status, self.message, self.field = status, message, field

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from service.client import ServiceCallError
+from service.errors import ServiceCallError
 
 app = typer.Typer(help="Register, inspect and promote policies — remotely (--url, --token) or locally.",
                   no_args_is_help=True)

@@ -36,7 +36,7 @@ def evaluate_command(
 
     from policy_store.errors import StoreError
     from policy_store.store import PolicyStore
-    from service.client import ServiceCallError
+    from service.errors import ServiceCallError
     from trainer import evaluate as ev
     from trainer.cli import parse_options
 

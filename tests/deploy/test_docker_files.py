@@ -24,7 +24,7 @@ from service.process import free_port
 REPO = Path(__file__).resolve().parents[2]
 DOCKER = REPO / "docker"
 # What the Dockerfile's build stage copies into /src (and Dockerfile.dockerignore lets through).
-BUILD_CONTEXT = ("pyproject.toml", "README.md", "policy_store", "service", "trainer")
+BUILD_CONTEXT = ("pyproject.toml", "README.md", "requirements.lock.txt", "policy_store", "service", "trainer")
 
 
 def _check(docker_dir: Path) -> subprocess.CompletedProcess[str]:
@@ -106,6 +106,11 @@ def test_build_steps_make_an_environment_that_serves(tmp_path: Path) -> None:
     assert version.startswith("2.13.0") and "+cpu" in version
     assert location.startswith(str(venv)), "the project must be installed, not linked to the source"
     assert not (venv / "bin" / "pytest").exists(), "the image gets no dev tools"
+    lean = subprocess.run(
+        [str(py), "-c", "import importlib.util as u; print([m for m in ('pettingzoo', 'matplotlib', "
+                        "'ray', 'lbforaging', 'fastapi', 'psycopg') if u.find_spec(m)])"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    assert lean.stdout.strip() == "['fastapi', 'psycopg']", "a serving image carries no trainer"
 
     # The image's entry point, with the database URL given as a secret file.
     store_dir = tmp_path / "data"

@@ -422,7 +422,8 @@ def test_sigterm_drains_in_flight_requests_and_the_others_take_new_ones(
         try:
             r = httpx.post(f"{draining.base}/v1/act/batch", content=batch, timeout=120,
                            headers={"content-type": "application/json"})
-            result_box["status"], result_box["n"] = r.status_code, len(r.json().get("responses", []))
+            result_box["status"], result_box["body"] = r.status_code, r.text[:300]
+            result_box["n"] = len(r.json().get("responses", []))
         except httpx.HTTPError as exc:
             result_box["error"] = repr(exc)
         result_box["done"] = time.monotonic()
@@ -441,7 +442,7 @@ def test_sigterm_drains_in_flight_requests_and_the_others_take_new_ones(
         time.sleep(1.0)
         result = load.stop()
     assert "error" not in result_box, result_box
-    assert result_box["status"] == 200 and result_box["n"] == 2500
+    assert result_box["status"] == 200 and result_box["n"] == 2500, result_box.get("body")
     assert result_box["done"] > signalled  # it was in flight when SIGTERM came
     assert not result.failures, f"{len(result.failures)} failed: {result.failures[:5]}"
     late = [t for t, base in result.answered if base == draining.base and t > exited]
@@ -482,6 +483,7 @@ def _until(predicate: Any, timeout_s: float, what: str) -> float:
 
 
 OUTAGE_S = 3.0
+AFTER_OUTAGE_WITHIN_S = 3.0
 
 
 def test_postgres_outage_degrades_and_recovers_by_itself(deployment: Deployment) -> None:
@@ -494,6 +496,11 @@ def test_postgres_outage_degrades_and_recovers_by_itself(deployment: Deployment)
     dep = deployment
     before = _snapshot(dep)
     writes: dict[str, httpx.Response] = {}
+    # Every replica has answered every step once: what it serves through the outage is loaded
+    # (a load's first second does not reach every pair on a busy machine).
+    for base in dep.live_bases():
+        for step in STEPS:
+            assert httpx.post(f"{base}/v1/act", json=step, timeout=10).status_code == 200
     with Load(dep, LOAD_S + 30, allow_read_503=True) as load:
         time.sleep(1.5)
         stopped = time.monotonic()
@@ -516,7 +523,9 @@ def test_postgres_outage_degrades_and_recovers_by_itself(deployment: Deployment)
         recovered = time.monotonic()
         r = dep.move(dep.replicas[1].base, TASK, 2, expect=1)
         assert r.status_code == 200, r.text
-        moved_after = _served_by_all(dep, f"{TASK}@2")
+        # Right after an outage the pollers' first rounds reconnect while 32 clients keep the two
+        # cores busy: measured 1.0-2.2 s here, against 0.3 s for a move in steady state.
+        moved_after = _served_by_all(dep, f"{TASK}@2", within_s=AFTER_OUTAGE_WITHIN_S)
         time.sleep(1.0)
         result = load.stop()
 

@@ -334,7 +334,7 @@ def test_stop_reports_not_serving_then_drains_the_call_in_flight(engine: Engine)
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def test_make_proto_regenerates_the_committed_code_byte_for_byte(tmp_path: Path) -> None:
     subprocess.run(
-        ["make", "-s", "-o", ".venv/.installed", "proto", f"PROTO_OUT={tmp_path}",
+        ["make", "-s", "-o", ".venv/.installed-all", "proto", f"PROTO_OUT={tmp_path}",
          f"BIN={Path(sys.executable).parent}"],
         cwd=ROOT, check=True, capture_output=True, timeout=60)
     committed = sorted(p.relative_to(GENERATED) for p in GENERATED.rglob("*")
