@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import re
+import sysconfig
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,8 +104,11 @@ def install_disagreements(installed: dict[str, str], pins: dict[str, Pin]) -> li
 
 
 def _installed() -> dict[str, str]:
+    """The distributions installed into this environment's site-packages (not what an imported
+    package put on sys.path: Ray adds its vendored psutil and colorama)."""
+    places = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
     return {canonicalize_name(d.metadata["Name"]): d.version
-            for d in importlib.metadata.distributions()}
+            for d in importlib.metadata.distributions(path=places)}
 
 
 @pytest.fixture(scope="module")
