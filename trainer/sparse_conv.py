@@ -60,17 +60,22 @@ class SparseConvolution:
         self._start = np.searchsorted(sample_sorted, np.arange(n), side="left")
         self._end = np.searchsorted(sample_sorted, np.arange(n), side="right")
 
-    def matrix(self, idx: np.ndarray) -> torch.Tensor:
-        """The sparse im2col matrix of the dynamic cells of samples ``idx``: (len(idx)·H·W, C·k·k)."""
-        channels, height, width = self.shape
+    def entries(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, columns, values) of :meth:`matrix`, sorted by row then column."""
+        _, height, width = self.shape
         start, end = self._start[idx], self._end[idx]
         lengths = end - start
         total = int(lengths.sum())
         offsets = np.cumsum(lengths) - lengths
         pos = np.repeat(start - offsets, lengths) + np.arange(total)
         rows = np.repeat(np.arange(len(idx)), lengths) * (height * width) + self._row[pos]
-        indices = torch.from_numpy(np.stack([rows, self._col[pos]]))
-        return torch.sparse_coo_tensor(indices, torch.from_numpy(self._val[pos]),
+        return rows, self._col[pos], self._val[pos]
+
+    def matrix(self, idx: np.ndarray) -> torch.Tensor:
+        """The sparse im2col matrix of the dynamic cells of samples ``idx``: (len(idx)·H·W, C·k·k)."""
+        channels, height, width = self.shape
+        rows, cols, vals = self.entries(idx)
+        return torch.sparse_coo_tensor(torch.from_numpy(np.stack([rows, cols])), torch.from_numpy(vals),
                                        (len(idx) * height * width, channels * self.kernel ** 2),
                                        is_coalesced=False, check_invariants=False)
 
@@ -87,3 +92,43 @@ class SparseConvolution:
 def dense_reference(observations: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """The dense convolution :class:`SparseConvolution` stands in for."""
     return functional.conv2d(observations, weight, bias, padding=weight.shape[-1] // 2)
+
+
+class StackedSparseConvolution:
+    """:class:`SparseConvolution` for K seeds at once, each with its own rollout and filters.
+
+    One sparse product serves every seed: seed ``s``'s rows are its samples' and its columns are
+    offset by ``s·C·k·k``, so the stacked filters ``(K·C·k·k, O)`` meet each row with its own
+    seed's; the static parts are one grouped convolution of K single images.
+    """
+
+    def __init__(self, rollouts: list[np.ndarray | None], kernel: int) -> None:
+        live = [r for r in rollouts if r is not None]
+        self.shape = live[0].shape[1:]
+        self.kernel = kernel
+        self.seeds = [None if r is None else SparseConvolution(r, kernel) for r in rollouts]
+        zero = torch.zeros((1, *self.shape))
+        self.static = torch.cat([zero if s is None else s.static for s in self.seeds], 1)
+
+    def __call__(self, idx: np.ndarray, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        """Seed s's ``conv2d(rollout_s[idx[s]], weight[s], bias[s], padding=k // 2)`` for every s:
+        ``idx`` (K, B), ``weight`` (K, O, C, k, k), ``bias`` (K, O); the result (K, B, O, H, W)."""
+        k, batch = idx.shape
+        channels, height, width = self.shape
+        out_channels = weight.shape[1]
+        cells, taps = height * width, channels * self.kernel ** 2
+        parts = [(r + s * batch * cells, c + s * taps, v)
+                 for s, conv in enumerate(self.seeds) if conv is not None
+                 for r, c, v in [conv.entries(idx[s])]]
+        rows, cols, vals = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        matrix = torch.sparse_coo_tensor(torch.from_numpy(np.stack([rows, cols])), torch.from_numpy(vals),
+                                         (k * batch * cells, k * taps), is_coalesced=False,
+                                         check_invariants=False)
+        filters = weight.reshape(k, out_channels, taps).transpose(1, 2).reshape(k * taps, out_channels)
+        dynamic = torch.sparse.mm(matrix, filters).reshape(k, batch, cells, out_channels).transpose(2, 3)
+        static = functional.conv2d(self.static, weight.reshape(k * out_channels, channels, self.kernel,
+                                                               self.kernel),
+                                   bias.reshape(-1), padding=self.kernel // 2, groups=k)
+        return dynamic.reshape(k, batch, out_channels, height, width) \
+            + static.reshape(k, 1, out_channels, height, width)
+

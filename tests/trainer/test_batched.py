@@ -1,0 +1,150 @@
+"""Seed-batched PPO: a seed's run does not depend on the seeds batched with it, it is the
+unbatched trainer's run up to float rounding, and each seed keeps its own restart rule."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from policy_store.networks import paper_spec, parse_spec
+from tests.trainer.test_restart import RULE, SMALL, SPEC, Coin
+from trainer.batched import StackedAdam, StackedNetworks, clip_per_seed, masked_ppo_loss, train_batched
+from trainer.ppo import PPOConfig, init_network, ppo_loss, train, train_with_restarts
+from trainer.views import task_view
+
+# One update each: 10-step episodes, a 100-step rollout, a budget of 10 episodes.
+ONE_UPDATE = PPOConfig(rollout_steps=100, buffer_size=200, update_epochs=3, minibatch_size=32,
+                       entropy_anneal_steps=10)
+CASES = {  # env, goal, options: an MLP (particle) and a convolution (cooking)
+    "particle": ("particle", "c2", {"max_steps": 10}),
+    "cooking": ("cooking", "tomato_lettuce", {"max_steps": 10}),
+}
+
+
+def _views(case: str, count: int) -> tuple[list[Any], dict[str, Any]]:
+    env, goal, options = CASES[case]
+    views = [task_view(env, goal, options)[0] for _ in range(count)]
+    spec = paper_spec("task", views[0].observation_shape, action_count=views[0].action_count)
+    return views, spec
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_a_seed_trains_the_same_alone_and_among_ten(case: str) -> None:
+    views, spec = _views(case, 11)
+    alone = train_batched(views[:1], spec, ONE_UPDATE, episodes=10, seeds=[3])[0][0]
+    among = train_batched(views[1:], spec, ONE_UPDATE, episodes=10, seeds=list(range(10)))
+    assert [len(r.updates) for r, _ in among] == [1] * 10
+    three = among[3][0]
+    assert three.episodes.returns == alone.episodes.returns
+    for name, tensor in alone.tensors().items():
+        np.testing.assert_allclose(three.tensors()[name], tensor, rtol=0, atol=1e-6, err_msg=name)
+    # ... and the update did move the weights, differently for each seed
+    start = init_network(parse_spec(spec), 3).state_dict_for_artifact()
+    moved = max(float(np.abs(alone.tensors()[n] - t.numpy()).max()) for n, t in start.items())
+    assert moved > 1e-3
+    assert not np.allclose(among[4][0].tensors()["policy.output.weight"],
+                           three.tensors()["policy.output.weight"])
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_a_batched_seed_is_the_unbatched_trainers_run(case: str) -> None:
+    views, spec = _views(case, 3)
+    batched = train_batched(views[:2], spec, ONE_UPDATE, episodes=10, seeds=[5, 6])[1][0]
+    plain = train(views[2], spec, ONE_UPDATE, episodes=10, seed=6)
+    assert batched.episodes.returns == plain.episodes.returns
+    assert batched.env_steps == plain.env_steps
+    for name, tensor in plain.tensors().items():
+        np.testing.assert_allclose(batched.tensors()[name], tensor, rtol=0, atol=2e-5, err_msg=name)
+    for key in ("pg_loss", "v_loss", "entropy"):
+        assert batched.updates[0][key] == pytest.approx(plain.updates[0][key], rel=1e-4, abs=1e-6)
+
+
+def test_the_masked_loss_is_each_seeds_ppo_loss() -> None:
+    gen = torch.Generator().manual_seed(0)
+    k, b, a = 3, 7, 5
+    logits, values = torch.randn(k, b, a, generator=gen), torch.randn(k, b, generator=gen)
+    actions = torch.randint(0, a, (k, b), generator=gen)
+    old, adv, ret = (torch.randn(k, b, generator=gen) for _ in range(3))
+    sizes = [7, 4, 1]  # a full minibatch, a short last one, a single sample (no normalisation)
+    mask = torch.arange(b)[None, :] < torch.tensor(sizes)[:, None]
+    coefs = torch.tensor([0.1, 0.05, 0.001])
+    config = PPOConfig()
+    got = masked_ppo_loss(logits, values, actions, old, adv, ret, mask, config, coefs)
+    for i, n in enumerate(sizes):
+        want = ppo_loss(logits[i, :n], values[i, :n], actions[i, :n], old[i, :n], adv[i, :n], ret[i, :n],
+                        config, float(coefs[i]))
+        for g, w in zip(got, want, strict=True):
+            assert float(g[i]) == pytest.approx(float(w), rel=1e-5, abs=1e-7)
+
+
+def test_stacked_adam_and_clipping_are_torchs_per_seed_and_skip_inactive_seeds() -> None:
+    spec = parse_spec(paper_spec("task", (6,), action_count=3, hidden=(4,)))
+    modules = [init_network(spec, s) for s in (0, 1)]
+    nets = StackedNetworks(spec, modules)
+    adam = StackedAdam(nets.flat, lr=1e-2, eps=1e-5, weight_decay=1e-4)
+    reference = init_network(spec, 0)
+    ref_opt = torch.optim.Adam(reference.parameters(), lr=1e-2, eps=1e-5, weight_decay=1e-4)
+    frozen = nets.flat[1].detach().clone()
+    obs = torch.randn(2, 5, 6, generator=torch.Generator().manual_seed(1))
+    for _ in range(4):
+        out = nets.forward(obs)
+        loss = (out["policy"] ** 2).sum((1, 2)) + out["value"].sum((1, 2))
+        nets.zero_grad()
+        nets.backward(loss.sum())
+        clip_per_seed(nets.flat, 0.3)
+        adam.step(torch.tensor([True, False]))
+        ref_out = reference(obs[0])
+        ref_loss = (ref_out["policy"] ** 2).sum() + ref_out["value"].sum()
+        ref_opt.zero_grad()
+        ref_loss.backward()
+        torch.nn.utils.clip_grad_norm_(reference.parameters(), 0.3)
+        ref_opt.step()
+    for name, tensor in reference.state_dict_for_artifact().items():
+        torch.testing.assert_close(nets.param(name)[0].detach(), tensor, rtol=0, atol=1e-6)
+    assert torch.equal(nets.flat[1].detach(), frozen)  # never stepped
+    assert adam.steps() == [4, 0]
+
+
+def test_the_stacked_numpy_forward_is_the_modules_forward() -> None:
+    spec = parse_spec(paper_spec("task", (4, 3, 5), action_count=6))
+    modules = [init_network(spec, s) for s in (2, 9)]
+    nets = StackedNetworks(spec, modules)
+    obs = np.random.default_rng(0).uniform(0, 1, (2, 4, 3, 5)).astype(np.float32)
+    with torch.no_grad():
+        stacked = nets.forward(torch.from_numpy(obs)[:, None])
+        for i, module in enumerate(modules):
+            want = module(torch.from_numpy(obs[i:i + 1]))
+            for name in ("policy", "value"):
+                np.testing.assert_allclose(nets.numpy_forward(name, obs)[i], want[name][0].numpy(),
+                                           rtol=1e-5, atol=1e-6)
+                np.testing.assert_allclose(stacked[name][i, 0].numpy(), want[name][0].numpy(),
+                                           rtol=1e-5, atol=1e-6)
+    back = nets.module_of(1)
+    for name, tensor in modules[1].state_dict_for_artifact().items():
+        assert torch.equal(back.state_dict_for_artifact()[name], tensor)
+
+
+def test_each_seed_keeps_its_own_restart_rule() -> None:
+    # seed 0 fails its first attempt, seed 1 never fails, seed 2 fails all three
+    batched = train_batched([Coin(unlucky={0, 2, 1002, 2002}) for _ in range(3)], SPEC, SMALL,
+                            episodes=300, seeds=[0, 1, 2], rule=RULE)
+    for (result, attempts), seed in zip(batched, (0, 1, 2), strict=True):
+        plain, plain_attempts = train_with_restarts(Coin(unlucky={0, 2, 1002, 2002}), SPEC, SMALL,
+                                                    episodes=300, seed=seed, rule=RULE)
+        assert [(a["seed"], a["episodes"], a["abandoned"]) for a in attempts] == \
+            [(a["seed"], a["episodes"], a["abandoned"]) for a in plain_attempts]
+        assert result.episodes.completed == plain.episodes.completed
+        for name, tensor in plain.tensors().items():
+            np.testing.assert_allclose(result.tensors()[name], tensor, rtol=0, atol=1e-4, err_msg=name)
+    assert [len(a) for _, a in batched] == [2, 1, 3]
+
+
+def test_bad_batches_are_refused() -> None:
+    views, spec = _views("particle", 2)
+    with pytest.raises(ValueError, match="one learner environment per seed"):
+        train_batched(views, spec, ONE_UPDATE, episodes=10, seeds=[0])
+    with pytest.raises(ValueError, match="seeds must differ"):
+        train_batched(views, spec, ONE_UPDATE, episodes=10, seeds=[1, 1])
