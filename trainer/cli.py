@@ -225,6 +225,9 @@ def _print_status(plan: Any, url: str, artifact_root: str | None, only: list[str
         detail = row["ref"] or ", ".join(row.get("waits_for", []))
         if "checkpoint" in row:
             detail = _resumes(row["checkpoint"])
+        if "batch" in row:
+            seeds = ",".join(str(s) for s in row["batch"]["seeds"])
+            detail = f"batch {row['batch']['number']} (seeds {seeds} together) {detail}".rstrip()
         typer.echo(f"{row['job']:<44} {row['episodes']:>6} episodes  {row['state']:<12} {detail}")
     counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "to run", "blocked", "not selected")}
     typer.echo(", ".join(f"{n} {s}" for s, n in counts.items() if n))

@@ -8,6 +8,7 @@ store is the only thing jobs share. What each kind writes into the store is list
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -122,27 +123,12 @@ def _train_ppo_job(job: JobSpec, partners: dict[str, FastNetwork], inputs: dict[
     rule = RestartRule.from_dict(job.restart) if job.restart else None
     extra: dict[str, Any] = {}
     if job.kind in ("task", "interaction"):
-        if job.kind == "task":
-            view, extra["learner_agent"] = task_view(job.env, job.goal, job.env_options)
-        else:
-            partner = partners[job.goal]
-            if job.critic_calibration is not None:
-                loaded = inputs[job.goal]
-                partner, extra["critic_calibration"] = calibrate_critic(
-                    job.env, job.goal, loaded.spec, loaded.tensors, job.env_options,
-                    CalibrationConfig.from_dict(job.critic_calibration), job.seed)
-            view = interaction_view(job.env, job.goal, partner, job.env_options, job.seed)
+        view, extra = _learner_view(job, inputs, partners)
         result, attempts = train_with_restarts(view, spec, config, episodes=job.episodes,
                                                seed=job.seed, rule=rule, progress=progress,
                                                checkpoint=checkpoint)
         if rule is not None:
-            extra["restart"] = {"rule": vars(rule), "attempts": attempts}
-            extra["training_cost"] = {
-                "attempts": len(attempts),
-                "env_steps": sum(a["env_steps"] for a in attempts),
-                "wall_time_s": round(sum(a["wall_time_s"] for a in attempts), 3),
-                "episodes": sum(a["episodes"] for a in attempts),
-            }
+            extra |= _restart_metadata(rule, attempts)
     else:
         result, cost = train_joint(job.env, job.goal, partners, spec, config, options=job.env_options,
                                    episodes=job.episodes, seed=job.seed, progress=progress,
@@ -150,6 +136,33 @@ def _train_ppo_job(job: JobSpec, partners: dict[str, FastNetwork], inputs: dict[
         extra["training_cost"] = cost
     extra["hyperparameters"] = config.as_dict()
     return result, extra
+
+
+def _learner_view(job: JobSpec, inputs: dict[str, LoadedPolicy],
+                  partners: dict[str, FastNetwork] | None = None) -> tuple[Any, dict[str, Any]]:
+    """A task or interaction job's learner environment, and what it adds to the metadata (the
+    learner's agent; the partner critic's calibration)."""
+    if job.kind == "task":
+        view, agent = task_view(job.env, job.goal, job.env_options)
+        return view, {"learner_agent": agent}
+    extra: dict[str, Any] = {}
+    loaded = inputs[job.goal]
+    partner = (partners or {}).get(job.goal) or FastNetwork(loaded.spec, loaded.tensors)
+    if job.critic_calibration is not None:
+        partner, extra["critic_calibration"] = calibrate_critic(
+            job.env, job.goal, loaded.spec, loaded.tensors, job.env_options,
+            CalibrationConfig.from_dict(job.critic_calibration), job.seed)
+    return interaction_view(job.env, job.goal, partner, job.env_options, job.seed), extra
+
+
+def _restart_metadata(rule: RestartRule, attempts: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"restart": {"rule": vars(rule), "attempts": attempts},
+            "training_cost": {
+                "attempts": len(attempts),
+                "env_steps": sum(a["env_steps"] for a in attempts),
+                "wall_time_s": round(sum(a["wall_time_s"] for a in attempts), 3),
+                "episodes": sum(a["episodes"] for a in attempts),
+            }}
 
 
 def _train_gi_job(job: JobSpec, policies: dict[str, FastNetwork], spec: dict[str, Any],
@@ -255,26 +268,94 @@ def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
             result, meta = _train_ppo_job(job, networks, inputs, spec, progress, _checkpoint(job, ctx))
             meta |= _ppo_metadata(result)
             tensors = result.tensors()
-        meta |= {
-            "plan": {"name": job.plan, "job": job.id, "fingerprint": job.fingerprint},
-            "seed": job.seed,
-            "budget": {"episodes": job.episodes},
-            "env_options": job.env_options,
-            "env_revision": envs.make(job.env).spec().revision,
-            "code_revision": ctx.code_revision,
-            "trainer": "coexist.trainer/1",
-        }
-        version = store.register(
-            job.env, job.kind, "" if job.kind == "goal_inference" else job.goal,
-            encode_safetensors(tensors), spec, actor=ctx.actor, metadata=_json_safe(meta),
-            trained_against=sorted(ctx.inputs.values()),
-            aliases=[ctx.alias] if ctx.alias else [],
-        )
+        return _register(store, job, ctx, spec, tensors, meta)
     finally:
         store.close()
+
+
+def _register(store: PolicyStore, job: JobSpec, ctx: RunContext, spec: dict[str, Any],
+              tensors: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
+    """Register a job's trained tensors with its metadata, draw its curves; ``run_job``'s result."""
+    meta = meta | {
+        "plan": {"name": job.plan, "job": job.id, "fingerprint": job.fingerprint},
+        "seed": job.seed,
+        "budget": {"episodes": job.episodes},
+        "env_options": job.env_options,
+        "env_revision": envs.make(job.env).spec().revision,
+        "code_revision": ctx.code_revision,
+        "trainer": "coexist.trainer/1",
+    }
+    version = store.register(
+        job.env, job.kind, "" if job.kind == "goal_inference" else job.goal,
+        encode_safetensors(tensors), spec, actor=ctx.actor, metadata=_json_safe(meta),
+        trained_against=sorted(ctx.inputs.values()),
+        aliases=[ctx.alias] if ctx.alias else [],
+    )
     png_path = Path(ctx.out_dir) / f"{_safe_name(job.id)}.png"
     png = curves.draw(meta["curves"], f"{version.ref} ({job.id})", png_path)
     return {"ref": version.ref, "summary": meta["summary"], "png": str(png) if png else None}
+
+
+# ---------------------------------------------------------------------------------------------
+# Seed batches: the seeds of one job trained together (trainer.batched)
+
+BATCHED_KINDS = ("task", "interaction")
+"""The job kinds whose seeds train as one batch; the others run a seed at a time."""
+
+
+def batch_key(job: JobSpec) -> str | None:
+    """What a job shares with the other seeds of its batch (None: it trains alone): everything
+    but its seed and its inputs, which are its own seed's task policies."""
+    if job.kind not in BATCHED_KINDS:
+        return None
+    return json.dumps([job.plan, job.kind, job.env, job.goal, job.episodes, job.env_options, job.ppo,
+                       job.network, job.restart, job.critic_calibration], sort_keys=True, default=str)
+
+
+def run_batch(jobs: list[JobSpec], ctxs: list[RunContext], report: Report) -> list[dict[str, Any]]:
+    """Train the seeds ``jobs`` of one job together and register each as its own version;
+    ``run_job``'s result per job, in order. A seed already in the store is reused, not trained."""
+    if len(jobs) != len(ctxs) or len({batch_key(j) for j in jobs}) != 1 or batch_key(jobs[0]) is None:
+        raise ValueError("a batch is the seeds of one task or interaction job, each with its context")
+    from trainer.batched import train_batched
+
+    store = PolicyStore.open(ctxs[0].database_url, ctxs[0].artifact_root)
+    try:
+        outcomes: dict[int, dict[str, Any]] = {}
+        todo: list[int] = []
+        for i, job in enumerate(jobs):
+            existing = find_existing(store, job)
+            if existing is None:
+                todo.append(i)
+            else:
+                summary = store.get_version(existing).metadata.get("summary", {})
+                outcomes[i] = {"ref": existing, "summary": summary, "png": None, "reused": True}
+        if todo:
+            first = jobs[todo[0]]
+            spec = _spec_for(first)
+            config = PPOConfig.from_dict(first.ppo)
+            rule = RestartRule.from_dict(first.restart) if first.restart else None
+            views, extras = [], []
+            for i in todo:
+                view, extra = _learner_view(jobs[i], _load_inputs(store, ctxs[i]))
+                views.append(view)
+                extras.append(extra)
+
+            def progress(index: int, stats: dict[str, float]) -> None:
+                report(jobs[todo[index]].id, stats)
+
+            trained = train_batched(views, spec, config, episodes=first.episodes,
+                                    seeds=[jobs[i].seed for i in todo], rule=rule, progress=progress)
+            batch = {"seeds": [jobs[i].seed for i in todo], "size": len(todo)}
+            for i, extra, (result, attempts) in zip(todo, extras, trained, strict=True):
+                meta = extra | _ppo_metadata(result) | {"hyperparameters": config.as_dict(),
+                                                        "seed_batch": batch}
+                if rule is not None:
+                    meta |= _restart_metadata(rule, attempts)
+                outcomes[i] = _register(store, jobs[i], ctxs[i], spec, result.tensors(), meta)
+    finally:
+        store.close()
+    return [outcomes[i] for i in range(len(jobs))]
 
 
 def _json_safe(value: Any) -> Any:

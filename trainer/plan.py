@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
-from trainer.jobs import JobSpec, Report, RunContext, find_existing, run_job
+from trainer.jobs import JobSpec, Report, RunContext, find_existing, run_batch, run_job
 
 KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
 _SECTION_KEYS = {
@@ -42,7 +42,7 @@ _SECTION_KEYS = {
     "joint": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
     "gpl": {"goals", "episodes", "env_options", "gpl"},
 }
-_TOP_KEYS = {"name", "env", "seeds", "alias", "ppo", "network", "env_options", *KINDS}
+_TOP_KEYS = {"name", "env", "seeds", "seed_batch", "alias", "ppo", "network", "env_options", *KINDS}
 
 
 class PlanError(ValueError):
@@ -64,6 +64,9 @@ class Plan:
     jobs: tuple[JobSpec, ...]
     depends: dict[str, tuple[str, ...]] = field(default_factory=dict)
     """Job id → ids of the jobs it waits for."""
+    seed_batch: int = 1
+    """At most this many seeds of one task or interaction job train together in one process
+    (``trainer.batched``); 1: a seed at a time."""
 
     def job(self, job_id: str) -> JobSpec:
         """The job named ``job_id``."""
@@ -165,6 +168,10 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
     seeds = raw.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
         raise PlanError(f"{source}: seeds must be a non-empty list of integers")
+    seed_batch = raw.get("seed_batch", 1)
+    if isinstance(seed_batch, bool) or not isinstance(seed_batch, int) or seed_batch < 1:
+        raise PlanError(f"{source}: seed_batch must be a positive integer (seeds trained together), "
+                        f"got {seed_batch!r}")
     alias = raw.get("alias")
     if alias is not None and not isinstance(alias, str):
         raise PlanError(f"{source}: alias must be a string")
@@ -268,7 +275,7 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
                     raise PlanError(f"{source}: [gpl]: needs task policies for {[goal]}, "
                                     "which [task] does not train")
                 add("gpl", goal, sections["gpl"], [goal])  # teammates run this goal's task policy
-    return Plan(name, env_name, tuple(seeds), alias, tuple(jobs), depends)
+    return Plan(name, env_name, tuple(seeds), alias, tuple(jobs), depends, seed_batch)
 
 
 def _gpl_settings(section: dict[str, Any], where: str) -> dict[str, Any]:
@@ -337,6 +344,15 @@ class InlineExecutor:
             future.set_exception(exc)
         return future
 
+    def submit_batch(self, jobs: list[JobSpec], ctxs: list[RunContext]) -> Future[list[dict[str, Any]]]:
+        """Run the seeds of one job together now (``trainer.jobs.run_batch``)."""
+        future: Future[list[dict[str, Any]]] = Future()
+        try:
+            future.set_result(run_batch(jobs, ctxs, self._report))
+        except Exception as exc:
+            future.set_exception(exc)
+        return future
+
     def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
         """Inline jobs report straight to the callback."""
         return iter(())
@@ -378,6 +394,10 @@ def _run_in_worker(job: JobSpec, ctx: RunContext) -> dict[str, Any]:
     return run_job(job, ctx, _queue_report)
 
 
+def _run_batch_in_worker(jobs: list[JobSpec], ctxs: list[RunContext]) -> list[dict[str, Any]]:
+    return run_batch(jobs, ctxs, _queue_report)
+
+
 class LocalExecutor:
     """A pool of ``workers`` processes on this machine (spawned: no forked torch state)."""
 
@@ -390,6 +410,10 @@ class LocalExecutor:
     def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
         """Queue the job on the pool."""
         return self._pool.submit(_run_in_worker, job, ctx)
+
+    def submit_batch(self, jobs: list[JobSpec], ctxs: list[RunContext]) -> Future[list[dict[str, Any]]]:
+        """Queue the seeds of one job on the pool, as one process's work."""
+        return self._pool.submit(_run_batch_in_worker, jobs, ctxs)
 
     def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
         """Drain the workers' progress reports."""
@@ -454,6 +478,27 @@ def register_environment(store: Any, env_name: str, actor: str) -> None:
                                spec["goals"], spec["options"], actor=actor)
 
 
+def batches(plan: Plan, jobs: Sequence[JobSpec]) -> list[list[JobSpec]]:
+    """``jobs`` grouped as they train: the seeds of one task or interaction job together, at most
+    ``plan.seed_batch`` a group (``trainer.jobs.batch_key``); every other job alone. In the
+    order of each group's first job."""
+    from trainer.jobs import batch_key
+
+    groups: dict[str, list[list[JobSpec]]] = {}
+    out: list[list[JobSpec]] = []
+    for job in jobs:
+        key = batch_key(job) if plan.seed_batch > 1 else None
+        if key is None:
+            out.append([job])
+            continue
+        chunks = groups.setdefault(key, [])
+        if not chunks or len(chunks[-1]) >= plan.seed_batch:
+            chunks.append([])
+            out.append(chunks[-1])
+        chunks[-1].append(job)
+    return out
+
+
 def plan_status(plan: Plan, store: Any, only: Sequence[str] | None = None,
                 checkpoint_dir: str | Path | None = None) -> list[dict[str, Any]]:
     """Each job's state against ``store``: ``done`` (with its ref), ``to run``, ``not selected``
@@ -482,6 +527,12 @@ def plan_status(plan: Plan, store: Any, only: Sequence[str] | None = None,
             if saved is not None:
                 row["checkpoint"] = saved
         rows.append(row)
+    to_run = [plan.job(r["job"]) for r in rows if r["state"] == "to run"]
+    by_id = {r["job"]: r for r in rows}
+    for number, group in enumerate(batches(plan, to_run), 1):
+        if len(group) > 1:
+            for job in group:
+                by_id[job.id]["batch"] = {"number": number, "seeds": [j.seed for j in group]}
     return rows
 
 
@@ -538,42 +589,57 @@ def run_plan(
     base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias,
                       checkpoint_dir=None if checkpoint_dir is None else str(checkpoint_dir),
                       checkpoint_every_s=checkpoint_every_s)
-    running: dict[Future[dict[str, Any]], JobSpec] = {}
+    # The seeds of one job go together when the executor can (``submit_batch``); a group is
+    # submitted once every job of it is ready, which the seeds of a job are at the same time.
+    batching = hasattr(executor, "submit_batch")
+    groups = batches(plan, pending) if batching else [[job] for job in pending]
+    running: dict[Future[Any], list[JobSpec]] = {}
     try:
-        while pending or running:
-            for job in list(pending):
-                deps = plan.depends.get(job.id, ())
-                if any(d in report.failed for d in deps):
-                    pending.remove(job)
-                    failed_inputs = ", ".join(d for d in deps if d in report.failed)
-                    report.failed[job.id] = f"an input failed: {failed_inputs}"
-                    notify(job.id, "failed", {"error": report.failed[job.id]})
-                elif all(d in done for d in deps):
-                    pending.remove(job)
-                    inputs = {plan.job(d).goal: done[d] for d in deps}
-                    notify(job.id, "started", {"episodes": job.episodes})
-                    running[executor.submit(job, replace(base, inputs=inputs))] = job
+        while groups or running:
+            for group in list(groups):
+                deps = {job.id: plan.depends.get(job.id, ()) for job in group}
+                broken = [job for job in group if any(d in report.failed for d in deps[job.id])]
+                if broken:
+                    groups.remove(group)
+                    for job in broken:
+                        failed_inputs = ", ".join(d for d in deps[job.id] if d in report.failed)
+                        report.failed[job.id] = f"an input failed: {failed_inputs}"
+                        notify(job.id, "failed", {"error": report.failed[job.id]})
+                    rest = [job for job in group if job not in broken]
+                    if rest:
+                        groups.append(rest)
+                elif all(d in done for job in group for d in deps[job.id]):
+                    groups.remove(group)
+                    ctxs = [replace(base, inputs={plan.job(d).goal: done[d] for d in deps[job.id]})
+                            for job in group]
+                    for job in group:
+                        notify(job.id, "started", {"episodes": job.episodes, "seed_batch": len(group)})
+                    future = (executor.submit(group[0], ctxs[0]) if len(group) == 1
+                              else executor.submit_batch(group, ctxs))  # type: ignore[attr-defined]
+                    running[future] = group
             if not running:
                 continue
             finished, _ = wait(list(running), timeout=0.25, return_when=FIRST_COMPLETED)
             for job_id, stats in executor.poll_progress():
                 notify(job_id, "progress", stats)
             for future in finished:
-                job = running.pop(future)
+                group = running.pop(future)
                 try:
-                    outcome = future.result()
+                    result = future.result()
                 except Exception as exc:
-                    report.failed[job.id] = f"{type(exc).__name__}: {exc}"
-                    notify(job.id, "failed", {"error": report.failed[job.id]})
+                    for job in group:
+                        report.failed[job.id] = f"{type(exc).__name__}: {exc}"
+                        notify(job.id, "failed", {"error": report.failed[job.id]})
                     continue
-                done[job.id] = outcome["ref"]
-                if outcome.get("reused"):  # another run registered it after this one started
-                    report.skipped[job.id] = outcome["ref"]
-                    notify(job.id, "skipped", {"ref": outcome["ref"]})
-                    continue
-                report.trained[job.id] = outcome["ref"]
-                report.summaries[job.id] = outcome["summary"]
-                notify(job.id, "finished", outcome)
+                for job, outcome in zip(group, result if len(group) > 1 else [result], strict=True):
+                    done[job.id] = outcome["ref"]
+                    if outcome.get("reused"):  # another run registered it after this one started
+                        report.skipped[job.id] = outcome["ref"]
+                        notify(job.id, "skipped", {"ref": outcome["ref"]})
+                        continue
+                    report.trained[job.id] = outcome["ref"]
+                    report.summaries[job.id] = outcome["summary"]
+                    notify(job.id, "finished", outcome)
     finally:
         executor.shutdown()
     return report

@@ -16,6 +16,7 @@ import os
 import random
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -417,14 +418,27 @@ def test_sigterm_drains_in_flight_requests_and_the_others_take_new_ones(
     # Encoded up front: the request must be on the server, being answered, when SIGTERM comes.
     batch = json.dumps({"requests": [{**STEPS[1], "sample": True, "seed": i} for i in range(2500)]})
     result_box: dict[str, Any] = {}
+    sent = threading.Event()
 
     def long_batch() -> None:
+        # A raw socket, so that SIGTERM comes once the whole request has reached the server (with
+        # httpx, a thread among the load's 32 could still be waiting for the GIL to connect).
+        host, port = draining.base.removeprefix("http://").split(":")
+        head = (f"POST /v1/act/batch HTTP/1.1\r\nhost: {host}\r\ncontent-type: application/json\r\n"
+                f"content-length: {len(batch)}\r\nconnection: close\r\n\r\n")
         try:
-            r = httpx.post(f"{draining.base}/v1/act/batch", content=batch, timeout=120,
-                           headers={"content-type": "application/json"})
-            result_box["status"], result_box["body"] = r.status_code, r.text[:300]
-            result_box["n"] = len(r.json().get("responses", []))
-        except httpx.HTTPError as exc:
+            with socket.create_connection((host, int(port)), timeout=120) as conn:
+                conn.sendall(head.encode() + batch.encode())
+                sent.set()
+                chunks = []
+                while chunk := conn.recv(1 << 16):
+                    chunks.append(chunk)
+            raw = b"".join(chunks)
+            status_line, _, rest = raw.partition(b"\r\n")
+            body = rest.partition(b"\r\n\r\n")[2]
+            result_box["status"], result_box["body"] = int(status_line.split()[1]), body[:300]
+            result_box["n"] = len(json.loads(body).get("responses", []))
+        except (OSError, ValueError, IndexError) as exc:
             result_box["error"] = repr(exc)
         result_box["done"] = time.monotonic()
 
@@ -432,7 +446,8 @@ def test_sigterm_drains_in_flight_requests_and_the_others_take_new_ones(
         time.sleep(1.0)
         worker = threading.Thread(target=long_batch)
         worker.start()
-        time.sleep(1.0)
+        assert sent.wait(timeout=30), result_box
+        time.sleep(0.5)  # the server reads it and starts answering
         signalled = time.monotonic()
         draining.signal(signal.SIGTERM)
         worker.join(timeout=120)

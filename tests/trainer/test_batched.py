@@ -3,6 +3,8 @@ unbatched trainer's run up to float rounding, and each seed keeps its own restar
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -10,11 +12,15 @@ import pytest
 import torch
 
 from policy_store.networks import paper_spec, parse_spec
+from policy_store.store import PolicyStore
 from tests.trainer.test_restart import RULE, SMALL, SPEC, Coin
 from trainer.batched import StackedAdam, StackedNetworks, clip_per_seed, masked_ppo_loss, train_batched
+from trainer.plan import InlineExecutor, PlanError, batches, parse_plan, run_plan
 from trainer.ppo import PPOConfig, init_network, ppo_loss, train, train_with_restarts
 from trainer.views import task_view
 
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "trainer" / "plans" / "tiny.toml"
 # One update each: 10-step episodes, a 100-step rollout, a budget of 10 episodes.
 ONE_UPDATE = PPOConfig(rollout_steps=100, buffer_size=200, update_epochs=3, minibatch_size=32,
                        entropy_anneal_steps=10)
@@ -148,3 +154,75 @@ def test_bad_batches_are_refused() -> None:
         train_batched(views, spec, ONE_UPDATE, episodes=10, seeds=[0])
     with pytest.raises(ValueError, match="seeds must differ"):
         train_batched(views, spec, ONE_UPDATE, episodes=10, seeds=[1, 1])
+
+
+
+# -- in a plan ----------------------------------------------------------------------------------
+
+
+def _three_seeds(tmp_path: Path, batch: int) -> tuple[Any, str]:
+    raw = tomllib.loads(TINY.read_text())
+    raw |= {"seeds": [0, 1, 2], "seed_batch": batch}
+    url = f"sqlite:///{tmp_path}/s.sqlite"
+    store = PolicyStore.open(url, str(tmp_path / "artifacts"), check_schema=False)
+    store.upgrade()
+    store.close()
+    return parse_plan(raw), url
+
+
+def test_a_plans_seeds_train_batched_and_each_registers_its_own_version(tmp_path: Path) -> None:
+    plan, url = _three_seeds(tmp_path, 3)
+    groups = batches(plan, list(plan.jobs))
+    sizes = {g[0].id.rsplit("/", 1)[0]: len(g) for g in groups}
+    assert sizes["task/a0"] == sizes["task/e4"] == sizes["interaction/a0"] == 3
+    assert sizes["goal_inference"] == sizes["joint/e4+a0"] == 1  # these kinds train a seed at a time
+    events: list[tuple[str, str, Any]] = []
+    progress: list[str] = []
+    report = run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),
+                      executor=InlineExecutor(lambda job, stats: progress.append(job)),
+                      out_dir=tmp_path / "run",
+                      on_event=lambda job, event, details: events.append((job, event, details)))
+    assert report.ok and len(report.trained) == len(plan.jobs) == 15
+    store = PolicyStore.open(url, str(tmp_path / "artifacts"))
+    try:
+        for seed in (0, 1, 2):
+            version = store.get_version(report.trained[f"interaction/a0/seed{seed}"])
+            assert version.metadata["seed"] == seed
+            assert version.metadata["seed_batch"] == {"seeds": [0, 1, 2], "size": 3}
+            # its partner is its own seed's task policy
+            assert list(version.trained_against) == [report.trained[f"task/a0/seed{seed}"]]
+        digests = {store.get_version(report.trained[f"task/a0/seed{s}"]).digest for s in (0, 1, 2)}
+        assert len(digests) == 3
+    finally:
+        store.close()
+    started = [d["seed_batch"] for job, e, d in events if e == "started" and job.startswith("task/")]
+    assert started == [3] * 6
+    assert "task/e4/seed2" in progress and "interaction/a0/seed1" in progress  # each seed reports
+    # run again: every seed is in the store and nothing trains
+    again = run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),
+                     executor=InlineExecutor(), out_dir=tmp_path / "run")
+    assert not again.trained and len(again.skipped) == 15
+
+
+def test_dry_run_shows_the_batches(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    plan_file = tmp_path / "three.toml"
+    plan_file.write_text(TINY.read_text().replace("seeds = [0]", "seeds = [0, 1, 2]\nseed_batch = 2"))
+    _, url = _three_seeds(tmp_path, 2)
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(plan_file),
+           "--database-url", url, "--artifact-root", str(tmp_path / "artifacts"), "--dry-run"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = {line.split()[0]: line for line in out.stdout.splitlines() if "/seed" in line}
+    assert "seeds 0,1 together" in lines["task/a0/seed0"] and "seeds 0,1 together" in lines["task/a0/seed1"]
+    assert "together" not in lines["task/a0/seed2"]  # the third seed: a batch of one
+    assert "together" not in lines["goal_inference/seed0"]
+
+
+@pytest.mark.parametrize("bad", [0, -1, True, "3"])
+def test_a_bad_seed_batch_is_refused(bad: Any) -> None:
+    raw = tomllib.loads(TINY.read_text()) | {"seed_batch": bad}
+    with pytest.raises(PlanError, match="seed_batch must be a positive integer"):
+        parse_plan(raw)
