@@ -38,7 +38,16 @@ from torch.nn import functional as F
 
 from policy_store.networks import NetworkSpec, build_loaded_module, parse_spec
 from trainer.fast import _im2col_index, sample_action
-from trainer.ppo import EpisodeLog, LearnerEnv, PPOConfig, RestartRule, TrainResult, compute_gae, init_network
+from trainer.ppo import (
+    EpisodeLog,
+    LearnerEnv,
+    PPOConfig,
+    RestartRule,
+    Rollout,
+    TrainResult,
+    compute_gae,
+    init_network,
+)
 from trainer.sparse_conv import StackedSparseConvolution
 
 SeedProgress = Callable[[int, dict[str, float]], None]
@@ -253,15 +262,6 @@ def clip_per_seed(flat: torch.Tensor, max_norm: float) -> torch.Tensor:
 
 
 @dataclass
-class _Rollout:
-    observations: np.ndarray
-    actions: np.ndarray
-    logprobs: np.ndarray
-    advantages: np.ndarray
-    returns: np.ndarray
-
-
-@dataclass
 class _Seed:
     """One seed's run: what ``trainer.ppo._Runner`` holds for one unbatched run, plus its attempt."""
 
@@ -346,7 +346,7 @@ def _train(envs: list[LearnerEnv], spec: NetworkSpec, config: PPOConfig, episode
         for i in live:
             _begin_rollout(runs[i], config, shape)
         _collect(runs, nets, config, episodes)
-        rollouts: dict[int, _Rollout] = {i: _end_rollout(runs[i], nets, i, config) for i in live}
+        rollouts: dict[int, Rollout] = {i: _end_rollout(runs[i], nets, i, config) for i in live}
         coefs = torch.zeros(k)
         before = {}
         for i in live:
@@ -415,18 +415,18 @@ def _collect(runs: list[_Seed], nets: StackedNetworks, config: PPOConfig, episod
             observations[i] = r.observation
 
 
-def _end_rollout(r: _Seed, nets: StackedNetworks, i: int, config: PPOConfig) -> _Rollout:
+def _end_rollout(r: _Seed, nets: StackedNetworks, i: int, config: PPOConfig) -> Rollout:
     n, b = r.n, r.buf
     r.env_steps += n
     last_value = 0.0 if b["dones"][n - 1] else nets.value_of(i, r.observation)
     advantages, returns = compute_gae(b["rewards"][:n], b["values"][:n], b["dones"][:n], last_value,
                                       config.gamma, config.gae_lambda)
-    rollout = _Rollout(b["obs"][:n], b["actions"][:n], b["logprobs"][:n], advantages, returns)
+    rollout = Rollout(b["obs"][:n], b["actions"][:n], b["logprobs"][:n], advantages, returns)
     r.buf = {}
     return rollout
 
 
-def _update(nets: StackedNetworks, adam: StackedAdam, rollouts: dict[int, _Rollout], config: PPOConfig,
+def _update(nets: StackedNetworks, adam: StackedAdam, rollouts: dict[int, Rollout], config: PPOConfig,
             coefs: torch.Tensor, generators: dict[int, torch.Generator], k: int
             ) -> dict[int, dict[str, float]]:
     """K epochs of stacked minibatch steps over every live seed's rollout (``trainer.ppo.update``
