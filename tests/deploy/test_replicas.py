@@ -416,7 +416,8 @@ def test_sigterm_drains_in_flight_requests_and_the_others_take_new_ones(
     dep = deployment
     draining = dep.replicas[0]
     # Encoded up front: the request must be on the server, being answered, when SIGTERM comes.
-    batch = json.dumps({"requests": [{**STEPS[1], "sample": True, "seed": i} for i in range(2500)]})
+    # 1,000 steps: about a second on an idle replica, a few under load, inside the 10 s grace.
+    batch = json.dumps({"requests": [{**STEPS[1], "sample": True, "seed": i} for i in range(1000)]})
     result_box: dict[str, Any] = {}
     sent = threading.Event()
 
@@ -447,7 +448,7 @@ def test_sigterm_drains_in_flight_requests_and_the_others_take_new_ones(
         worker = threading.Thread(target=long_batch)
         worker.start()
         assert sent.wait(timeout=30), result_box
-        time.sleep(0.5)  # the server reads it and starts answering
+        time.sleep(0.2)  # the server reads it and starts answering
         signalled = time.monotonic()
         draining.signal(signal.SIGTERM)
         worker.join(timeout=120)
@@ -457,7 +458,7 @@ def test_sigterm_drains_in_flight_requests_and_the_others_take_new_ones(
         time.sleep(1.0)
         result = load.stop()
     assert "error" not in result_box, result_box
-    assert result_box["status"] == 200 and result_box["n"] == 2500, result_box.get("body")
+    assert result_box["status"] == 200 and result_box["n"] == 1000, result_box.get("body")
     assert result_box["done"] > signalled  # it was in flight when SIGTERM came
     assert not result.failures, f"{len(result.failures)} failed: {result.failures[:5]}"
     late = [t for t, base in result.answered if base == draining.base and t > exited]
