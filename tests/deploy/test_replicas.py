@@ -499,7 +499,7 @@ def _until(predicate: Any, timeout_s: float, what: str) -> float:
 
 
 OUTAGE_S = 3.0
-AFTER_OUTAGE_WITHIN_S = 3.0
+AFTER_OUTAGE_WITHIN_S = 5.0
 
 
 def test_postgres_outage_degrades_and_recovers_by_itself(deployment: Deployment) -> None:
@@ -540,7 +540,7 @@ def test_postgres_outage_degrades_and_recovers_by_itself(deployment: Deployment)
         r = dep.move(dep.replicas[1].base, TASK, 2, expect=1)
         assert r.status_code == 200, r.text
         # Right after an outage the pollers' first rounds reconnect while 32 clients keep the two
-        # cores busy: measured 1.0-2.2 s here, against 0.3 s for a move in steady state.
+        # cores busy: measured 1.0-3.0 s here, against 0.3 s for a move in steady state.
         moved_after = _served_by_all(dep, f"{TASK}@2", within_s=AFTER_OUTAGE_WITHIN_S)
         time.sleep(1.0)
         result = load.stop()
