@@ -37,6 +37,16 @@ import torch
 from torch.nn import functional as F
 
 from policy_store.networks import NetworkSpec, build_loaded_module, parse_spec
+from trainer.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    Saved,
+    generator_tensor,
+    history_from_json,
+    history_to_json,
+    random_streams,
+    restore_random_streams,
+)
 from trainer.fast import _im2col_index, sample_action
 from trainer.ppo import (
     EpisodeLog,
@@ -286,6 +296,13 @@ class _Seed:
     n: int = 0
     finished: int = 0
     collecting: bool = False
+    # checkpoints (trainer.checkpoint)
+    resume_streams: dict[str, Any] | None = None
+    """The env's streams before the reset of the episode in flight (None: cut by a full buffer)."""
+    fresh_attempt: bool = False
+    """The seed has just started an attempt (a restart) and has not collected yet."""
+    resumed: list[dict[str, Any]] = field(default_factory=list)
+    saved_done: bool = False
 
     def start(self, attempt_seed: int) -> None:
         """A fresh run with ``attempt_seed`` (as ``trainer.ppo.train`` starts one)."""
@@ -306,12 +323,16 @@ def train_batched(
     seeds: Sequence[int],
     rule: RestartRule | None = None,
     progress: SeedProgress | None = None,
+    checkpoints: Sequence[Checkpoint | None] | None = None,
 ) -> list[tuple[TrainResult, list[dict[str, Any]]]]:
     """Train one policy per seed, ``envs[i]`` being seed ``seeds[i]``'s learner environment.
 
     Returns, per seed, what ``trainer.ppo.train_with_restarts`` returns for it: the kept run and
     every attempt's record. Under ``rule`` an abandoned seed starts its next attempt in its slot
-    while the others go on.
+    while the others go on. With ``checkpoints`` (one per seed, or None for a seed without), each
+    seed resumes from its own save and saves between updates, every ``every_s`` seconds; a
+    seed's result is the same whether or not it was stopped and resumed, and whichever seeds
+    share its batch. The files go once every seed has finished.
     """
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
@@ -319,20 +340,23 @@ def train_batched(
         raise ValueError("give one learner environment per seed, and at least one seed")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must differ, got {list(seeds)}")
+    saves: list[Checkpoint | None] = list(checkpoints) if checkpoints is not None else [None] * len(seeds)
+    if len(saves) != len(seeds):
+        raise ValueError("give one checkpoint (or None) per seed")
     parsed = parse_spec(spec)
     if set(parsed.networks) != {"policy", "value"}:
         raise ValueError("PPO needs a spec with a policy and a value network")
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
-        return _train(list(envs), parsed, config, episodes, list(seeds), rule, progress)
+        return _train(list(envs), parsed, config, episodes, list(seeds), rule, progress, saves)
     finally:
         torch.set_num_threads(threads)
 
 
 def _train(envs: list[LearnerEnv], spec: NetworkSpec, config: PPOConfig, episodes: int,
-           seeds: list[int], rule: RestartRule | None,
-           progress: SeedProgress | None) -> list[tuple[TrainResult, list[dict[str, Any]]]]:
+           seeds: list[int], rule: RestartRule | None, progress: SeedProgress | None,
+           saves: list[Checkpoint | None]) -> list[tuple[TrainResult, list[dict[str, Any]]]]:
     k = len(seeds)
     attempts_allowed = rule.attempts if rule is not None else 1
     runs = [_Seed(env, seed) for env, seed in zip(envs, seeds, strict=True)]
@@ -340,6 +364,12 @@ def _train(envs: list[LearnerEnv], spec: NetworkSpec, config: PPOConfig, episode
     adam = StackedAdam(nets.flat, config.learning_rate, 1e-5, config.weight_decay)
     for run in runs:
         run.start(run.seed)
+    for i, save in enumerate(saves):
+        saved = save.load() if save is not None else None
+        if saved is not None and saved.state.get("seed") == runs[i].seed:
+            _resume_seed(runs[i], i, saved, nets, adam, spec, rule)
+    every = min((s.every_s for s in saves if s is not None), default=math.inf)
+    last_save = time.perf_counter()
     shape = tuple(envs[0].observation_shape)
     while not all(r.done for r in runs):
         live = [i for i, r in enumerate(runs) if not r.done]
@@ -359,12 +389,20 @@ def _train(envs: list[LearnerEnv], spec: NetworkSpec, config: PPOConfig, episode
         for i in live:
             _after_update(runs[i], i, stats[i], float(coefs[i]), before[i], episodes, rule,
                           attempts_allowed, nets, adam, spec, progress)
+        if time.perf_counter() - last_save >= every and not all(r.done for r in runs):
+            for i, save in enumerate(saves):
+                if save is not None:
+                    _save_seed(runs[i], i, save, nets, adam)
+            last_save = time.perf_counter()
+    for save in saves:
+        if save is not None:
+            save.remove()
     results = []
     for i, r in enumerate(runs):
         module = nets.module_of(i)
         wall = time.perf_counter() - r.started
         results.append((TrainResult(module.eval(), spec.to_json(), r.log, r.history, r.env_steps, wall,
-                                    r.abandoned), r.attempts))
+                                    r.abandoned, r.resumed), r.attempts))
     return results
 
 
@@ -374,6 +412,7 @@ def _begin_rollout(r: _Seed, config: PPOConfig, shape: tuple[int, ...]) -> None:
              "logprobs": np.zeros(cap, dtype=np.float32), "rewards": np.zeros(cap, dtype=np.float64),
              "values": np.zeros(cap, dtype=np.float64), "dones": np.zeros(cap, dtype=np.bool_)}
     r.n, r.finished, r.collecting = 0, 0, True
+    r.resume_streams, r.fresh_attempt = None, False
 
 
 def _collect(runs: list[_Seed], nets: StackedNetworks, config: PPOConfig, episodes: int) -> None:
@@ -405,10 +444,11 @@ def _collect(runs: list[_Seed], nets: StackedNetworks, config: PPOConfig, episod
                 r.log.completed.append(bool(info.get("completed", False)))
                 r.episode_return, r.episode_length = 0.0, 0
                 r.finished += 1
-                next_obs = r.env.reset()
                 episodes_left = episodes - (len(r.log.returns) - r.finished)
                 if n >= config.rollout_steps or r.finished >= episodes_left:
                     r.collecting = False
+                    r.resume_streams = random_streams(r.env)  # where a checkpoint resumes
+                next_obs = r.env.reset()
             if n >= config.buffer_size:
                 r.collecting = False
             r.observation = np.array(next_obs, dtype=np.float32)
@@ -534,9 +574,7 @@ def _after_update(r: _Seed, i: int, stats: dict[str, float], coef: float, done_b
         if rate is not None and rate < rule.min_completion:
             r.attempts.append(_attempt_record(r, attempt_seed, rule, abandoned=True))
             r.attempt += 1
-            nets.load_seed(i, init_network(spec, rule.seed(r.seed, r.attempt)))
-            adam.reset_seed(i)
-            r.start(rule.seed(r.seed, r.attempt))
+            _start_attempt(r, i, nets, adam, spec, rule)
             return
     if len(r.log.returns) >= episodes:
         r.done = True
@@ -552,3 +590,80 @@ def _attempt_record(r: _Seed, attempt_seed: int, rule: RestartRule | None, aband
     if rule is not None:
         record["window_completion"] = rule.window_completion(r.log.completed)
     return record
+
+
+def _start_attempt(r: _Seed, i: int, nets: StackedNetworks, adam: StackedAdam, spec: NetworkSpec,
+                   rule: RestartRule) -> None:
+    """Slot ``i`` starts the seed's attempt ``r.attempt`` afresh (a restart)."""
+    nets.load_seed(i, init_network(spec, rule.seed(r.seed, r.attempt)))
+    adam.reset_seed(i)
+    r.resume_streams = random_streams(r.env)  # as the abandoned attempt left them
+    r.fresh_attempt = True
+    r.start(rule.seed(r.seed, r.attempt))
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints, one per seed (trainer.checkpoint)
+
+
+def _save_seed(r: _Seed, i: int, save: Checkpoint, nets: StackedNetworks, adam: StackedAdam) -> None:
+    """Seed ``i``'s state between two updates; nothing when its rollout was cut mid-episode, nor
+    again once its finished state is saved."""
+    if r.saved_done or (not r.done and r.resume_streams is None):
+        return
+    log = r.log
+    state: dict[str, Any] = {
+        "seed": r.seed, "attempt": r.attempt, "attempts": r.attempts, "done": r.done,
+        "abandoned": r.abandoned, "fresh_attempt": r.fresh_attempt,
+        "history": history_to_json(r.history), "resumed": r.resumed,
+        "wall_time_s": time.perf_counter() - r.started,
+        "runner": {"log": {"returns": log.returns, "lengths": log.lengths, "completed": log.completed},
+                   "env_steps": r.env_steps, "rng": dict(r.rng.bit_generator.state),
+                   "env_streams": r.resume_streams},
+    }
+    tensors = {"params": nets.flat[i].detach(), "generator": generator_tensor(r.generator),
+               "observation": torch.from_numpy(r.observation)}
+    moments = adam.optimizer.state.get(adam.rows[i], {})
+    tensors |= {f"adam.{key}": value for key, value in moments.items()}
+    save.save(state, tensors)
+    r.saved_done = r.done
+
+
+def _resume_seed(r: _Seed, i: int, saved: Saved, nets: StackedNetworks, adam: StackedAdam,
+                 spec: NetworkSpec, rule: RestartRule | None) -> None:
+    """Put seed ``i``'s save into its slot and its environment (``r`` has just been started)."""
+    state, t = saved.state, saved.tensors
+    r.attempt, r.attempts = int(state["attempt"]), list(state["attempts"])
+    r.resumed = [*state.get("resumed", []), {"episode": len(state["runner"]["log"]["returns"]),
+                                             "env_steps": int(state["runner"]["env_steps"]),
+                                             "saved_by": state.get("writer", "")}]
+    if state.get("fresh_attempt"):  # saved before the attempt's first rollout: start it again
+        assert rule is not None
+        restore_random_streams(r.env, state["runner"]["env_streams"])
+        _start_attempt(r, i, nets, adam, spec, rule)
+        r.started -= float(state["wall_time_s"])
+        return
+    r.start(rule.seed(r.seed, r.attempt) if rule is not None else r.seed)  # as its attempt began
+    with torch.no_grad():
+        nets.flat[i].copy_(t["params"])
+    moments = {key[len("adam."):]: value.clone() for key, value in t.items() if key.startswith("adam.")}
+    if moments:
+        adam.optimizer.state[adam.rows[i]] = moments
+    r.generator.set_state(t["generator"])
+    runner = state["runner"]
+    r.log = EpisodeLog(list(runner["log"]["returns"]), list(runner["log"]["lengths"]),
+                       list(runner["log"]["completed"]))
+    r.history = history_from_json(state["history"])
+    r.env_steps = int(runner["env_steps"])
+    r.rng.bit_generator.state = runner["rng"]
+    r.started = time.perf_counter() - float(state["wall_time_s"])
+    r.done, r.abandoned, r.saved_done = bool(state["done"]), bool(state["abandoned"]), bool(state["done"])
+    if r.done:
+        return
+    restore_random_streams(r.env, runner["env_streams"])
+    observation = np.array(r.env.reset(), dtype=np.float32)
+    if not np.array_equal(observation, t["observation"].numpy()):
+        raise CheckpointError("the environment does not come back to the saved episode from its "
+                              "random streams; this checkpoint cannot resume it (delete it to "
+                              "start the job afresh)")
+    r.observation, r.resume_streams = observation, runner["env_streams"]

@@ -20,10 +20,11 @@ from policy_store.networks import paper_spec
 from policy_store.store import LoadedPolicy, PolicyStore
 from trainer import curves, envs
 from trainer.calibration import CalibrationConfig, calibrate_critic
+from trainer.checkpoint import Checkpoint
 from trainer.fast import FastNetwork
 from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
-from trainer.joint import train_joint
-from trainer.ppo import Checkpoint, PPOConfig, RestartRule, TrainResult, train_with_restarts
+from trainer.joint import joint_cost, joint_view, parse_combination, train_joint
+from trainer.ppo import PPOConfig, RestartRule, TrainResult, train_with_restarts
 from trainer.views import goal_sampler, interaction_view, observation_shape, task_view
 
 Report = Callable[[str, dict[str, float]], None]
@@ -71,7 +72,7 @@ class RunContext:
     inputs: dict[str, str] = field(default_factory=dict)
     """Goal → exact task-policy ref (``env/task/goal@N``) of every goal the job needs."""
     checkpoint_dir: str | None = None
-    """Where PPO jobs (task, interaction, joint) save their state (``trainer.ppo.Checkpoint``);
+    """Where PPO jobs (task, interaction, joint) save their state (``trainer.checkpoint.Checkpoint``);
     None: never."""
     checkpoint_every_s: float = 300.0
     """Seconds between a job's saves."""
@@ -104,7 +105,7 @@ def _ppo_metadata(result: TrainResult) -> dict[str, Any]:
 def checkpoint_for(job: JobSpec, checkpoint_dir: str | Path, every_s: float = 300.0,
                    writer: str = "") -> Checkpoint:
     """The job's checkpoint file, named by its id and fingerprint (a changed job starts afresh)."""
-    path = Path(checkpoint_dir) / f"{_safe_name(job.id)}-{job.fingerprint}.ckpt"
+    path = Path(checkpoint_dir) / f"{_safe_name(job.id)}-{job.fingerprint}.checkpoint.safetensors"
     return Checkpoint(path, every_s, tag=job.fingerprint, writer=writer)
 
 
@@ -299,7 +300,7 @@ def _register(store: PolicyStore, job: JobSpec, ctx: RunContext, spec: dict[str,
 # ---------------------------------------------------------------------------------------------
 # Seed batches: the seeds of one job trained together (trainer.batched)
 
-BATCHED_KINDS = ("task", "interaction")
+BATCHED_KINDS = ("task", "interaction", "joint")
 """The job kinds whose seeds train as one batch; the others run a seed at a time."""
 
 
@@ -316,7 +317,8 @@ def run_batch(jobs: list[JobSpec], ctxs: list[RunContext], report: Report) -> li
     """Train the seeds ``jobs`` of one job together and register each as its own version;
     ``run_job``'s result per job, in order. A seed already in the store is reused, not trained."""
     if len(jobs) != len(ctxs) or len({batch_key(j) for j in jobs}) != 1 or batch_key(jobs[0]) is None:
-        raise ValueError("a batch is the seeds of one task or interaction job, each with its context")
+        raise ValueError("a batch is the seeds of one task, interaction or joint job, each with its "
+                         "context")
     from trainer.batched import train_batched
 
     store = PolicyStore.open(ctxs[0].database_url, ctxs[0].artifact_root)
@@ -337,7 +339,7 @@ def run_batch(jobs: list[JobSpec], ctxs: list[RunContext], report: Report) -> li
             rule = RestartRule.from_dict(first.restart) if first.restart else None
             views, extras = [], []
             for i in todo:
-                view, extra = _learner_view(jobs[i], _load_inputs(store, ctxs[i]))
+                view, extra = _batch_view(jobs[i], _load_inputs(store, ctxs[i]))
                 views.append(view)
                 extras.append(extra)
 
@@ -345,17 +347,28 @@ def run_batch(jobs: list[JobSpec], ctxs: list[RunContext], report: Report) -> li
                 report(jobs[todo[index]].id, stats)
 
             trained = train_batched(views, spec, config, episodes=first.episodes,
-                                    seeds=[jobs[i].seed for i in todo], rule=rule, progress=progress)
+                                    seeds=[jobs[i].seed for i in todo], rule=rule, progress=progress,
+                                    checkpoints=[_checkpoint(jobs[i], ctxs[i]) for i in todo])
             batch = {"seeds": [jobs[i].seed for i in todo], "size": len(todo)}
             for i, extra, (result, attempts) in zip(todo, extras, trained, strict=True):
                 meta = extra | _ppo_metadata(result) | {"hyperparameters": config.as_dict(),
                                                         "seed_batch": batch}
                 if rule is not None:
                     meta |= _restart_metadata(rule, attempts)
+                if jobs[i].kind == "joint":
+                    meta["training_cost"] = joint_cost(jobs[i].env, jobs[i].goal, result)
                 outcomes[i] = _register(store, jobs[i], ctxs[i], spec, result.tensors(), meta)
     finally:
         store.close()
     return [outcomes[i] for i in range(len(jobs))]
+
+
+def _batch_view(job: JobSpec, inputs: dict[str, LoadedPolicy]) -> tuple[Any, dict[str, Any]]:
+    """One seed's learner environment in a batch, and what it adds to the metadata."""
+    if job.kind != "joint":
+        return _learner_view(job, inputs)
+    partners = {goal: FastNetwork(p.spec, p.tensors) for goal, p in inputs.items()}
+    return joint_view(job.env, parse_combination(job.goal), partners, job.env_options, job.seed), {}
 
 
 def _json_safe(value: Any) -> Any:

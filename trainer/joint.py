@@ -17,8 +17,9 @@ import numpy as np
 
 from policy_store.entities import JOINT_GOAL_SEPARATOR
 from trainer import envs
+from trainer.checkpoint import Checkpoint
 from trainer.fast import FastNetwork, PolicyActor
-from trainer.ppo import Checkpoint, PPOConfig, ProgressCallback, TrainResult, train
+from trainer.ppo import PPOConfig, ProgressCallback, TrainResult, train
 from trainer.single_agent import Actor, JointReward, SingleAgentView
 from trainer.views import goal_sampler, goals_for
 
@@ -64,11 +65,16 @@ def train_joint(env_name: str, goal: str, task_policies: Mapping[str, FastNetwor
     view = joint_view(env_name, combination, task_policies, options, seed)
     result = train(view, spec, config, episodes=episodes, seed=seed, progress=progress,
                    checkpoint=checkpoint)
-    cost = {
+    return result, joint_cost(env_name, goal, result)
+
+
+def joint_cost(env_name: str, goal: str, result: TrainResult) -> dict[str, Any]:
+    """What one combination's joint learner cost, beside how many combinations its team size has."""
+    combination = parse_combination(goal)
+    return {
         "combination": combination,
         "wall_time_s": round(result.wall_time_s, 3),
         "env_steps": result.env_steps,
         "episodes": len(result.episodes.returns),
         "combinations_for_this_team_size": combination_count(env_name, len(combination)),
     }
-    return result, cost

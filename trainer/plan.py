@@ -65,7 +65,7 @@ class Plan:
     depends: dict[str, tuple[str, ...]] = field(default_factory=dict)
     """Job id → ids of the jobs it waits for."""
     seed_batch: int = 1
-    """At most this many seeds of one task or interaction job train together in one process
+    """At most this many seeds of one task, interaction or joint job train together in one process
     (``trainer.batched``); 1: a seed at a time."""
 
     def job(self, job_id: str) -> JobSpec:
@@ -479,7 +479,7 @@ def register_environment(store: Any, env_name: str, actor: str) -> None:
 
 
 def batches(plan: Plan, jobs: Sequence[JobSpec]) -> list[list[JobSpec]]:
-    """``jobs`` grouped as they train: the seeds of one task or interaction job together, at most
+    """``jobs`` grouped as they train: the seeds of one task, interaction or joint job together, at most
     ``plan.seed_batch`` a group (``trainer.jobs.batch_key``); every other job alone. In the
     order of each group's first job."""
     from trainer.jobs import batch_key

@@ -24,11 +24,9 @@ Choices where the paper is silent or ambiguous (also in ``docs/training.md``):
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
@@ -36,6 +34,16 @@ import torch
 from torch import nn
 
 from policy_store.networks import NetworkSpec, build_module, parse_spec
+from trainer.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    Saved,
+    generator_tensor,
+    history_from_json,
+    history_to_json,
+    random_streams,
+    restore_random_streams,
+)
 from trainer.config import check_ints, from_table
 from trainer.fast import FastNetwork, sample_action
 
@@ -306,6 +314,36 @@ class _Runner:
         self.episode_return, self.episode_length = 0.0, 0
         self.log = EpisodeLog()
         self.env_steps = 0
+        self.resume_streams: dict[str, Any] | None = None
+        """The env's random streams just before the reset that began the episode in flight,
+        when the last rollout ended at an episode's end (``trainer.checkpoint``): None when a
+        full buffer cut the episode, and the run cannot save there."""
+
+    def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        """What a checkpoint keeps of the runner between two updates (JSON, tensors)."""
+        assert self.resume_streams is not None
+        log = self.log
+        return ({"log": {"returns": log.returns, "lengths": log.lengths, "completed": log.completed},
+                 "env_steps": self.env_steps, "rng": _jsonable_state(self.rng),
+                 "env_streams": self.resume_streams},
+                {"observation": torch.from_numpy(self.observation)})
+
+    def resume(self, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
+        """Continue from :meth:`state`: the env's streams go back to where they were before the
+        reset of the saved episode, and the reset is done again (it must give the saved
+        observation)."""
+        restore_random_streams(self.env, state["env_streams"])
+        observation = np.array(self.env.reset(), dtype=np.float32)
+        if not np.array_equal(observation, tensors["observation"].numpy()):
+            raise CheckpointError("the environment does not come back to the saved episode from its "
+                                  "random streams; this checkpoint cannot resume it (delete it to "
+                                  "start the job afresh)")
+        self.observation = observation
+        self.log = EpisodeLog(list(state["log"]["returns"]), list(state["log"]["lengths"]),
+                              list(state["log"]["completed"]))
+        self.env_steps = int(state["env_steps"])
+        self.rng.bit_generator.state = state["rng"]
+        self.resume_streams = state["env_streams"]
 
     def collect(self, net: FastNetwork, config: PPOConfig, episodes_left: int) -> Rollout:
         """At least ``rollout_steps`` steps, then to the end of the episode (at most ``buffer_size``),
@@ -319,6 +357,7 @@ class _Runner:
         values = np.zeros(cap, dtype=np.float64)
         dones = np.zeros(cap, dtype=np.bool_)
         n, finished = 0, 0
+        self.resume_streams = None
         while n < cap:
             obs[n] = self.observation
             logits, values[n] = net.logits_and_value(self.observation)
@@ -338,8 +377,11 @@ class _Runner:
                 self.log.completed.append(bool(info.get("completed", False)))
                 self.episode_return, self.episode_length = 0.0, 0
                 finished += 1
+                ending = n >= config.rollout_steps or finished >= episodes_left
+                if ending:  # the next rollout's first episode: where a checkpoint resumes
+                    self.resume_streams = random_streams(self.env)
                 next_obs = self.env.reset()
-                if n >= config.rollout_steps or finished >= episodes_left:
+                if ending:
                     self.observation = np.array(next_obs, dtype=np.float32)
                     break
             self.observation = np.array(next_obs, dtype=np.float32)
@@ -434,64 +476,6 @@ ProgressCallback = Callable[[dict[str, float]], None]
 
 
 @dataclass(frozen=True)
-class Checkpoint:
-    """Where a run saves its whole state every ``every_s`` seconds, so that a killed run (a
-    machine stopped, a session over) resumes from its last save instead of from scratch.
-
-    The state is the networks, Adam's moments, the torch generator, and the learner's env with
-    every generator in it (pickled: the env is plain Python and numpy), taken between updates;
-    resuming gives the same weights, bit for bit, as the run that was never stopped. A file is
-    trusted local scratch written by this trainer (pickle runs code when loaded): never load
-    one from elsewhere. It is removed once its run ends.
-    """
-
-    path: Path
-    every_s: float = 300.0
-    """Seconds between saves (the first after ``every_s``)."""
-    tag: str = ""
-    """What the file belongs to (a job's fingerprint): a file with another tag is ignored."""
-    writer: str = ""
-    """Who saves (the trainer's code revision): a resumed run records whose save it continued."""
-
-    def load(self) -> dict[str, Any] | None:
-        """The saved state, if there is one for this tag."""
-        if not self.path.exists():
-            return None
-        state = torch.load(self.path, weights_only=False)
-        return state if state.get("tag") == self.tag else None
-
-    def progress(self, recent: int = 500) -> dict[str, Any] | None:
-        """Where the saved run stands, for a status line: the episode it resumes at, the attempt
-        (1-based), its completion rate over its last ``recent`` episodes, when it was saved."""
-        try:
-            state = self.load()
-        except Exception as exc:  # a status line names it; the run itself would fail on it
-            return {"error": f"{type(exc).__name__}: {exc}"}
-        if state is None:
-            return None
-        out: dict[str, Any] = {"attempt": int(state.get("attempt", 0)) + 1, "episode": 0,
-                               "saved_at": self.path.stat().st_mtime}
-        runner = state.get("runner")
-        if runner is not None:  # else a marker between attempts: the next one starts afresh
-            done = runner.log.completed
-            out |= {"episode": len(done), "env_steps": int(runner.env_steps),
-                    "recent_episodes": min(recent, len(done)),
-                    "recent_completion": float(np.mean(done[-recent:])) if done else 0.0}
-        return out
-
-    def save(self, state: dict[str, Any]) -> None:
-        """Write ``state`` atomically (a crash mid-write leaves the previous save)."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        torch.save({**state, "tag": self.tag, "writer": self.writer}, tmp)
-        os.replace(tmp, self.path)
-
-    def remove(self) -> None:
-        """The run ended: its saves are no longer needed."""
-        self.path.unlink(missing_ok=True)
-
-
-@dataclass(frozen=True)
 class RestartRule:
     """When a run is abandoned and started over with another seed (a plan's ``restart`` table).
 
@@ -577,19 +561,9 @@ def train(
         abandoned = False
         start = time.perf_counter()
         saved = checkpoint.load() if checkpoint is not None else None
-        if saved is not None and saved.get("seed") == seed and "runner" in saved:
-            module.load_state_dict(saved["module"])
-            optimizer.load_state_dict(saved["optimizer"])
-            generator.set_state(saved["generator"])
-            runner, history = saved["runner"], saved["history"]
-            resumed = [*saved.get("resumed", []),
-                       {"episode": len(runner.log.returns), "env_steps": runner.env_steps,
-                        "saved_by": saved.get("writer", "")}]
-            # The saved env's state goes into the caller's env object, so that whatever the
-            # caller does with it next (a restart's next attempt) sees the state it would have.
-            vars(env).update(vars(runner.env))
-            runner.env = env
-            start -= saved["wall_time_s"]
+        if saved is not None and saved.state.get("seed") == seed and "runner" in saved.state:
+            history, resumed = _resume(saved, module, optimizer, generator, runner)
+            start -= saved.state["wall_time_s"]
         last_save = time.perf_counter()
         while len(runner.log.returns) < episodes:
             done_before = len(runner.log.returns)
@@ -616,11 +590,12 @@ def train(
                     abandoned = True
                     break
             if checkpoint is not None and time.perf_counter() - last_save >= checkpoint.every_s \
-                    and len(runner.log.returns) < episodes:
-                checkpoint.save({"seed": seed, "module": module.state_dict(),
-                                 "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-                                 "runner": runner, "history": history, "resumed": resumed,
-                                 "wall_time_s": time.perf_counter() - start, **(checkpoint_extra or {})})
+                    and len(runner.log.returns) < episodes and runner.resume_streams is not None:
+                state, tensors = runner.state()
+                tensors |= _module_tensors(module, optimizer, generator)
+                checkpoint.save({"seed": seed, "runner": state, "history": history_to_json(history),
+                                 "resumed": resumed, "wall_time_s": time.perf_counter() - start,
+                                 **(checkpoint_extra or {})}, tensors)
                 last_save = time.perf_counter()
         wall = time.perf_counter() - start
         if checkpoint is not None:
@@ -629,6 +604,38 @@ def train(
         torch.set_num_threads(threads)
     return TrainResult(module.eval(), parsed.to_json(), runner.log, history, runner.env_steps, wall,
                        abandoned, resumed)
+
+
+def _module_tensors(module: Any, optimizer: torch.optim.Optimizer,
+                    generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """A run's networks, Adam's per-parameter state and its minibatch generator, as tensors."""
+    tensors = {f"module.{name}": t for name, t in module.state_dict().items()}
+    for index, values in optimizer.state_dict()["state"].items():
+        tensors |= {f"optimizer.{index}.{key}": t for key, t in values.items()}
+    return tensors | {"generator": generator_tensor(generator)}
+
+
+def _resume(saved: Saved, module: Any, optimizer: torch.optim.Optimizer, generator: torch.Generator,
+            runner: _Runner) -> tuple[list[dict[str, float]], list[dict[str, Any]]]:
+    """Load a save into a freshly built run; (history, resumed records)."""
+    t = saved.tensors
+    module.load_state_dict({k[len("module."):]: v for k, v in t.items() if k.startswith("module.")})
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in t.items():
+        if key.startswith("optimizer."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": optimizer.state_dict()["param_groups"]})
+    generator.set_state(t["generator"])
+    runner.resume(saved.state["runner"], t)
+    resumed = [*saved.state.get("resumed", []),
+               {"episode": len(runner.log.returns), "env_steps": runner.env_steps,
+                "saved_by": saved.state.get("writer", "")}]
+    return history_from_json(saved.state["history"]), resumed
+
+
+def _jsonable_state(rng: np.random.Generator) -> dict[str, Any]:
+    return dict(rng.bit_generator.state)
 
 
 def train_with_restarts(
@@ -645,9 +652,14 @@ def train_with_restarts(
     """:func:`train`, started over under ``rule`` (none: one run); (kept run, every attempt's record).
     With ``checkpoint``, a stopped job resumes in the attempt it was in."""
     saved = checkpoint.load() if checkpoint is not None else None
-    first = int(saved.get("attempt", 0)) if saved is not None else 0
-    attempts: list[dict[str, Any]] = list(saved.get("attempts", [])) if saved is not None else []
+    first = int(saved.state.get("attempt", 0)) if saved is not None else 0
+    attempts: list[dict[str, Any]] = list(saved.state.get("attempts", [])) if saved is not None else []
     count = rule.attempts if rule is not None else 1
+    if saved is not None and "runner" not in saved.state and "env_streams" in saved.state:
+        # A marker between attempts: the env's streams as the abandoned attempt left them (a
+        # partner's sampler goes on across attempts). One reset makes the lazily made ones exist.
+        env.reset(seed=seed)
+        restore_random_streams(env, saved.state["env_streams"])
     for attempt in range(min(first, count - 1), count):
         attempt_seed = rule.seed(seed, attempt) if rule is not None else seed
         last = attempt == count - 1
@@ -669,7 +681,8 @@ def train_with_restarts(
         if not result.abandoned:
             return result, attempts
         if checkpoint is not None:  # a stop before the next attempt's first save resumes there
-            checkpoint.save({"attempt": attempt + 1, "attempts": list(attempts)})
+            checkpoint.save({"attempt": attempt + 1, "attempts": list(attempts),
+                             "env_streams": random_streams(env)})
         if progress is not None:
             progress({"episodes": float(record["episodes"]), "attempt": float(attempt + 1),
                       "abandoned": 1.0, "window_completion": float(record["window_completion"])})

@@ -43,7 +43,7 @@ ResetOptions = Callable[[np.random.Generator], dict[str, Any]]
 @dataclass(frozen=True)
 class GoalDraw:
     """Reset options drawing every agent's goal: its fixed one, or one of its ``choices``.
-    A class rather than a closure so that a learner's env pickles (training checkpoints)."""
+    A class rather than a closure, so that a learner's env stays plain picklable data."""
 
     agents: tuple[str, ...]
     choices: tuple[tuple[str, ...], ...]

@@ -160,6 +160,14 @@ def test_bad_batches_are_refused() -> None:
 # -- in a plan ----------------------------------------------------------------------------------
 
 
+def _metadata(url: str, tmp_path: Path, trained: dict[str, str], job: str) -> list[dict[str, Any]]:
+    store = PolicyStore.open(url, str(tmp_path / "artifacts"))
+    try:
+        return [store.get_version(trained[f"{job}/seed{s}"]).metadata for s in (0, 1, 2)]
+    finally:
+        store.close()
+
+
 def _three_seeds(tmp_path: Path, batch: int) -> tuple[Any, str]:
     raw = tomllib.loads(TINY.read_text())
     raw |= {"seeds": [0, 1, 2], "seed_batch": batch}
@@ -174,8 +182,8 @@ def test_a_plans_seeds_train_batched_and_each_registers_its_own_version(tmp_path
     plan, url = _three_seeds(tmp_path, 3)
     groups = batches(plan, list(plan.jobs))
     sizes = {g[0].id.rsplit("/", 1)[0]: len(g) for g in groups}
-    assert sizes["task/a0"] == sizes["task/e4"] == sizes["interaction/a0"] == 3
-    assert sizes["goal_inference"] == sizes["joint/e4+a0"] == 1  # these kinds train a seed at a time
+    assert sizes["task/a0"] == sizes["task/e4"] == sizes["interaction/a0"] == sizes["joint/e4+a0"] == 3
+    assert sizes["goal_inference"] == 1  # trains a seed at a time
     events: list[tuple[str, str, Any]] = []
     progress: list[str] = []
     report = run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),
@@ -197,6 +205,9 @@ def test_a_plans_seeds_train_batched_and_each_registers_its_own_version(tmp_path
         store.close()
     started = [d["seed_batch"] for job, e, d in events if e == "started" and job.startswith("task/")]
     assert started == [3] * 6
+    joint = [store_meta for store_meta in _metadata(url, tmp_path, report.trained, "joint/e4+a0")]
+    assert [m["seed_batch"]["size"] for m in joint] == [3, 3, 3]
+    assert all(m["training_cost"]["combination"] == ["e4", "a0"] for m in joint)
     assert "task/e4/seed2" in progress and "interaction/a0/seed1" in progress  # each seed reports
     # run again: every seed is in the store and nothing trains
     again = run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),

@@ -349,22 +349,20 @@ def test_dry_run_says_what_is_done_what_would_run_and_what_waits(tmp_path: Path)
 
 
 def test_dry_run_says_where_a_checkpointed_job_resumes(tmp_path: Path) -> None:
-    from types import SimpleNamespace
-
+    from trainer.checkpoint import Checkpoint
     from trainer.jobs import checkpoint_for
-    from trainer.ppo import Checkpoint, EpisodeLog
 
     url = f"sqlite:///{tmp_path}/s.sqlite"
     _store(url, tmp_path).close()
     jobs = {j.id: j for j in load_plan(TINY).jobs}
     saves = tmp_path / "saves"
-    log = EpisodeLog(returns=[0.0] * 8, lengths=[10] * 8, completed=[False] * 4 + [True, False, True, True])
+    log = {"returns": [0.0] * 8, "lengths": [10] * 8, "completed": [False] * 4 + [True, False, True, True]}
     checkpoint_for(jobs["task/a0/seed0"], saves).save(
-        {"seed": 0, "attempt": 1, "runner": SimpleNamespace(log=log, env_steps=80)})
+        {"seed": 0, "attempt": 1, "runner": {"log": log, "env_steps": 80}})
     checkpoint_for(jobs["task/e4/seed0"], saves).save({"attempt": 2})  # between two attempts
     stale = checkpoint_for(jobs["interaction/a0/seed0"], saves)  # saved under another fingerprint
     Checkpoint(stale.path, tag="another fingerprint").save(
-        {"seed": 0, "runner": SimpleNamespace(log=log, env_steps=80)})
+        {"seed": 0, "runner": {"log": log, "env_steps": 80}})
     checkpoint_for(jobs["joint/e4+a0/seed0"], saves).path.write_bytes(b"not a checkpoint")
     cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(TINY),
            "--database-url", url, "--artifact-root", str(tmp_path / "artifacts"), "--dry-run",
