@@ -47,6 +47,7 @@ from trainer.checkpoint import (
     random_streams,
     restore_random_streams,
 )
+from trainer.config import check_device_name
 from trainer.fast import _im2col_index, sample_action
 from trainer.ppo import (
     EpisodeLog,
@@ -64,6 +65,20 @@ SeedProgress = Callable[[int, dict[str, float]], None]
 """Progress: (index of the seed in the batch, the same figures as ``trainer.ppo.train`` reports)."""
 
 
+def resolve_device(name: str) -> torch.device:
+    """The torch device a batch trains on; a ValueError when it is not there."""
+    check_device_name(name)
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {name!r}: torch sees no CUDA device on this machine "
+                             f"(torch {torch.__version__}); train on 'cpu'")
+        index = int(name.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ValueError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA "
+                             "device(s)")
+    return torch.device(name)
+
+
 # ---------------------------------------------------------------------------------------------
 # K networks, stacked
 
@@ -72,13 +87,20 @@ class StackedNetworks:
     """The policy and value networks of K seeds in one ``(K, P)`` tensor, ``flat``: row s is seed
     s's P parameters, and each named parameter is a ``(K, *shape)`` leaf over its columns.
 
-    ``numpy_forward`` reads numpy views of the same memory (the optimiser updates it in place), so
-    the rollouts always act with the current weights without a copy.
+    On the CPU, ``numpy_forward`` reads numpy views of the same memory (the optimiser updates it in
+    place), so the rollouts always act with the current weights without a copy. On another device
+    (``device="cuda"``), or with ``rollouts="torch"``, the rollouts' forward is the torch one there,
+    its outputs copied back.
     """
 
-    def __init__(self, spec: NetworkSpec, modules: Sequence[Any]) -> None:
+    def __init__(self, spec: NetworkSpec, modules: Sequence[Any], device: torch.device | None = None,
+                 rollouts: str | None = None) -> None:
         self.spec = spec
         self.k = len(modules)
+        self.device = device or torch.device("cpu")
+        self.rollouts = rollouts or ("numpy" if self.device.type == "cpu" else "torch")
+        if self.rollouts not in ("numpy", "torch") or (self.rollouts, self.device.type) == ("numpy", "cuda"):
+            raise ValueError(f"rollouts must be 'numpy' (on the CPU) or 'torch', got {self.rollouts!r}")
         states = [m.state_dict_for_artifact() for m in modules]
         self._columns: dict[str, tuple[int, int, tuple[int, ...]]] = {}
         offset = 0
@@ -86,7 +108,7 @@ class StackedNetworks:
             self._columns[name] = (offset, offset + tensor.numel(), tuple(tensor.shape))
             offset += tensor.numel()
         self.flat = torch.cat([torch.stack([s[n] for s in states]).reshape(self.k, -1)
-                               for n in self._columns], 1).contiguous()
+                               for n in self._columns], 1).contiguous().to(self.device)
         self.flat.grad = torch.zeros_like(self.flat)
         # Each parameter is a leaf of its own whose memory is its columns of `flat`, and so is its
         # gradient: a backward accumulates straight into `flat.grad`, which the optimiser reads.
@@ -97,9 +119,12 @@ class StackedNetworks:
             leaf = self.flat[:, a:b].view(self.k, *shape).requires_grad_()
             leaf.grad = self.flat.grad[:, a:b].view(self.k, *shape)
             self._params[n] = leaf
-        flat = self.flat.numpy()
-        self._views = {n: flat[:, a:b].reshape(self.k, *shape) for n, (a, b, shape) in self._columns.items()}
-        assert all(np.shares_memory(v, flat) for v in self._views.values())
+        self._views: dict[str, np.ndarray] = {}
+        if self.rollouts == "numpy":
+            flat = self.flat.numpy()
+            self._views = {n: flat[:, a:b].reshape(self.k, *shape)
+                           for n, (a, b, shape) in self._columns.items()}
+            assert all(np.shares_memory(v, flat) for v in self._views.values())
         self._tanh = spec.activation == "tanh"
         self._index: dict[str, np.ndarray] = {}
         for name, net in spec.networks.items():
@@ -151,8 +176,11 @@ class StackedNetworks:
 
     def sparse_conv(self, rollouts: list[np.ndarray | None]) -> StackedSparseConvolution | None:
         """The rollouts' observations laid out for :meth:`forward_sparse`, when the policy and the
-        value network start with the same convolution (the paper's grid networks)."""
+        value network start with the same convolution (the paper's grid networks), on the CPU
+        (elsewhere the grouped ``conv2d`` of :meth:`forward` runs)."""
         policy, value = self.spec.networks["policy"], self.spec.networks["value"]
+        if self.device.type != "cpu":
+            return None
         if policy.architecture != "conv_mlp" or value.architecture != "conv_mlp" \
                 or (policy.conv_kernel, policy.conv_channels) != (value.conv_kernel, value.conv_channels):
             return None
@@ -187,6 +215,8 @@ class StackedNetworks:
         """Sub-network ``name`` of the seeds ``seeds`` for one observation each: ``obs`` is
         ``(k, *input_shape)`` (k seeds), the result ``(k, out)``."""
         net = self.spec.networks[name]
+        if self.rollouts == "torch":
+            return self._torch_rollout(name, obs, seeds)
         v = self._views
         x = np.asarray(obs, dtype=np.float32)
         k = x.shape[0]
@@ -208,6 +238,14 @@ class StackedNetworks:
                 x = self._act(x)
         return x
 
+    def _torch_rollout(self, name: str, obs: np.ndarray, seeds: slice) -> np.ndarray:
+        """:meth:`numpy_forward` through :meth:`forward` on the networks' device."""
+        x = torch.zeros((self.k, 1, *self.spec.input_shape), device=self.device)
+        x[seeds, 0] = torch.as_tensor(np.asarray(obs, dtype=np.float32)).to(self.device)
+        with torch.no_grad():
+            out = self.forward(x)[name][:, 0]
+        return out[seeds].cpu().numpy()
+
     def _act(self, x: np.ndarray) -> np.ndarray:
         return np.tanh(x) if self._tanh else np.maximum(x, 0.0)
 
@@ -221,11 +259,11 @@ class StackedNetworks:
         """Put ``module``'s weights into slot ``seed`` (a restarted attempt's fresh init)."""
         with torch.no_grad():
             for name, tensor in module.state_dict_for_artifact().items():
-                self.param(name)[seed].copy_(tensor)
+                self.param(name)[seed].copy_(tensor.to(self.device))
 
     def module_of(self, seed: int) -> Any:
         """A module holding a copy of slot ``seed``'s current weights."""
-        return build_loaded_module(self.spec, {name: self.param(name)[seed].detach().clone()
+        return build_loaded_module(self.spec, {name: self.param(name)[seed].detach().cpu().clone()
                                                for name in self._columns})
 
 
@@ -324,6 +362,7 @@ def train_batched(
     rule: RestartRule | None = None,
     progress: SeedProgress | None = None,
     checkpoints: Sequence[Checkpoint | None] | None = None,
+    device: str = "cpu",
 ) -> list[tuple[TrainResult, list[dict[str, Any]]]]:
     """Train one policy per seed, ``envs[i]`` being seed ``seeds[i]``'s learner environment.
 
@@ -332,7 +371,9 @@ def train_batched(
     while the others go on. With ``checkpoints`` (one per seed, or None for a seed without), each
     seed resumes from its own save and saves between updates, every ``every_s`` seconds; a
     seed's result is the same whether or not it was stopped and resumed, and whichever seeds
-    share its batch. The files go once every seed has finished.
+    share its batch. The files go once every seed has finished. ``device`` is where the stacked
+    networks, their updates and their rollouts' forwards run (``cpu``, ``cuda``, ``cuda:N``); the
+    environments step on the CPU.
     """
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
@@ -341,6 +382,7 @@ def train_batched(
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must differ, got {list(seeds)}")
     saves: list[Checkpoint | None] = list(checkpoints) if checkpoints is not None else [None] * len(seeds)
+    where = resolve_device(device)
     if len(saves) != len(seeds):
         raise ValueError("give one checkpoint (or None) per seed")
     parsed = parse_spec(spec)
@@ -349,18 +391,19 @@ def train_batched(
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
-        return _train(list(envs), parsed, config, episodes, list(seeds), rule, progress, saves)
+        return _train(list(envs), parsed, config, episodes, list(seeds), rule, progress, saves, where)
     finally:
         torch.set_num_threads(threads)
 
 
 def _train(envs: list[LearnerEnv], spec: NetworkSpec, config: PPOConfig, episodes: int,
            seeds: list[int], rule: RestartRule | None, progress: SeedProgress | None,
-           saves: list[Checkpoint | None]) -> list[tuple[TrainResult, list[dict[str, Any]]]]:
+           saves: list[Checkpoint | None], device: torch.device
+           ) -> list[tuple[TrainResult, list[dict[str, Any]]]]:
     k = len(seeds)
     attempts_allowed = rule.attempts if rule is not None else 1
     runs = [_Seed(env, seed) for env, seed in zip(envs, seeds, strict=True)]
-    nets = StackedNetworks(spec, [init_network(spec, s) for s in seeds])
+    nets = StackedNetworks(spec, [init_network(spec, s) for s in seeds], device)
     adam = StackedAdam(nets.flat, config.learning_rate, 1e-5, config.weight_decay)
     for run in runs:
         run.start(run.seed)
@@ -475,9 +518,11 @@ def _update(nets: StackedNetworks, adam: StackedAdam, rollouts: dict[int, Rollou
     sizes = {i: len(r.actions) for i, r in rollouts.items()}
     longest = max(sizes.values())
     shape = rollouts[next(iter(rollouts))].observations.shape[1:]
-    obs = torch.zeros((k, longest, *shape))
-    actions = torch.zeros((k, longest), dtype=torch.int64)
-    old_logprobs, advantages, returns = (torch.zeros((k, longest)) for _ in range(3))
+    device = nets.device
+    obs = torch.zeros((k, longest, *shape), device=device)
+    actions = torch.zeros((k, longest), dtype=torch.int64, device=device)
+    old_logprobs, advantages, returns = (torch.zeros((k, longest), device=device) for _ in range(3))
+    coefs = coefs.to(device)
     for i, r in rollouts.items():
         n = sizes[i]
         obs[i, :n] = torch.from_numpy(r.observations)
@@ -487,9 +532,9 @@ def _update(nets: StackedNetworks, adam: StackedAdam, rollouts: dict[int, Rollou
         returns[i, :n] = torch.from_numpy(r.returns)
     sparse = nets.sparse_conv([rollouts[i].observations if i in rollouts else None for i in range(k)])
     steps = math.ceil(longest / mb)
-    rows = torch.arange(k)[:, None]
-    sums = torch.zeros((k, 5), dtype=torch.float64)
-    counts = torch.zeros(k)
+    rows = torch.arange(k, device=device)[:, None]
+    sums = torch.zeros((k, 5), dtype=torch.float64, device=device)
+    counts = torch.zeros(k, device=device)
     for epoch in range(config.update_epochs):
         order = torch.zeros((k, steps * mb), dtype=torch.int64)
         valid = torch.zeros((k, steps * mb), dtype=torch.bool)
@@ -499,7 +544,11 @@ def _update(nets: StackedNetworks, adam: StackedAdam, rollouts: dict[int, Rollou
         for j in range(steps):
             idx, mask = order[:, j * mb:(j + 1) * mb], valid[:, j * mb:(j + 1) * mb]
             active = mask.any(1)
-            out = nets.forward(obs[rows, idx]) if sparse is None else nets.forward_sparse(sparse, idx.numpy())
+            if sparse is not None:
+                out = nets.forward_sparse(sparse, idx.numpy())
+            else:
+                idx, mask = idx.to(device), mask.to(device)
+                out = nets.forward(obs[rows, idx])
             terms = masked_ppo_loss(out["policy"], out["value"][..., 0], actions[rows, idx],
                                     old_logprobs[rows, idx], advantages[rows, idx], returns[rows, idx],
                                     mask, config, coefs)
@@ -508,9 +557,10 @@ def _update(nets: StackedNetworks, adam: StackedAdam, rollouts: dict[int, Rollou
             clip_per_seed(nets.flat, config.max_grad_norm)
             adam.step(active)
             if epoch == config.update_epochs - 1:
-                sums += torch.stack([t.detach() for t in terms[1:]], 1).double() * active[:, None]
-                counts += active
-    means = sums / counts.clamp(min=1)[:, None]
+                on = active.to(device)
+                sums += torch.stack([t.detach() for t in terms[1:]], 1).double() * on[:, None]
+                counts += on
+    means = (sums / counts.clamp(min=1)[:, None]).cpu()
     names = ("pg_loss", "v_loss", "entropy", "approx_kl", "clip_fraction")
     return {i: dict(zip(names, means[i].tolist(), strict=True)) for i in rollouts}
 
@@ -621,10 +671,10 @@ def _save_seed(r: _Seed, i: int, save: Checkpoint, nets: StackedNetworks, adam: 
                    "env_steps": r.env_steps, "rng": dict(r.rng.bit_generator.state),
                    "env_streams": r.resume_streams},
     }
-    tensors = {"params": nets.flat[i].detach(), "generator": generator_tensor(r.generator),
+    tensors = {"params": nets.flat[i].detach().cpu(), "generator": generator_tensor(r.generator),
                "observation": torch.from_numpy(r.observation)}
     moments = adam.optimizer.state.get(adam.rows[i], {})
-    tensors |= {f"adam.{key}": value for key, value in moments.items()}
+    tensors |= {f"adam.{key}": value.cpu() for key, value in moments.items()}
     save.save(state, tensors)
     r.saved_done = r.done
 
@@ -645,8 +695,9 @@ def _resume_seed(r: _Seed, i: int, saved: Saved, nets: StackedNetworks, adam: St
         return
     r.start(rule.seed(r.seed, r.attempt) if rule is not None else r.seed)  # as its attempt began
     with torch.no_grad():
-        nets.flat[i].copy_(t["params"])
-    moments = {key[len("adam."):]: value.clone() for key, value in t.items() if key.startswith("adam.")}
+        nets.flat[i].copy_(t["params"].to(nets.device))
+    moments = {key[len("adam."):]: value.to(nets.device).clone() for key, value in t.items()
+               if key.startswith("adam.")}
     if moments:
         adam.optimizer.state[adam.rows[i]] = moments
     r.generator.set_state(t["generator"])

@@ -143,6 +143,9 @@ def train_plan(
         "that a job stopped mid-way resumes from its last save (default: <out>/checkpoints)."),
     checkpoint_every: float = typer.Option(
         300.0, "--checkpoint-every", help="Seconds between a job's saves; 0 turns checkpoints off."),
+    device: str | None = typer.Option(
+        None, "--device", help="Where PPO jobs train their networks: cpu, cuda or cuda:N (default: the "
+        "plan's device, else cpu). The environments always step on the CPU."),
 ) -> None:
     """Train a plan's policies into the store; jobs already there (same plan and seed) are skipped."""
     from policy_store.config import StoreSettings
@@ -164,6 +167,9 @@ def train_plan(
                 select_jobs(parsed, only)  # a pattern matching nothing: refused before anything runs
         except PlanError as exc:
             raise ValueError(str(exc)) from None
+        from trainer.batched import resolve_device
+
+        resolve_device(device or parsed.device)  # a device that is not here: refused before anything runs
         settings = StoreSettings()
         url = database_url or settings.database_url
         out_dir = out or Path("runs") / parsed.name
@@ -192,7 +198,7 @@ def train_plan(
                 report = run_plan(parsed, database_url=url, artifact_root=artifact_root,
                                   executor=executor, out_dir=out_dir, on_event=on_event,
                                   only=only, checkpoint_dir=checkpoints,
-                                  checkpoint_every_s=checkpoint_every)
+                                  checkpoint_every_s=checkpoint_every, device=device)
             except StoreError as exc:
                 raise ValueError(str(exc)) from None
         out_dir.mkdir(parents=True, exist_ok=True)

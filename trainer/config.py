@@ -24,3 +24,14 @@ def check_ints(config: object, section: str, names: tuple[str, ...], *, low: int
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{section}.{name} must be a {kind} integer, got {value!r}")
+
+
+def check_device_name(device: object) -> str:
+    """``cpu``, ``cuda`` or ``cuda:N``: where a trainer's networks live; a ValueError otherwise.
+    Whether such a device is present is checked where the networks are built
+    (``trainer.batched.resolve_device``)."""
+    if isinstance(device, str):
+        kind, _, index = device.partition(":")
+        if device == "cpu" or (kind == "cuda" and (not _ or index.isdigit())):
+            return device
+    raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")

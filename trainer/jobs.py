@@ -76,6 +76,8 @@ class RunContext:
     None: never."""
     checkpoint_every_s: float = 300.0
     """Seconds between a job's saves."""
+    device: str = "cpu"
+    """Where PPO jobs train their networks (``trainer.batched``: cuda trains there)."""
 
 
 def _spec_for(job: JobSpec) -> dict[str, Any]:
@@ -247,6 +249,8 @@ def run_job(job: JobSpec, ctx: RunContext, report: Report) -> dict[str, Any]:
     the same store) registered this job since the plan was read, its version is returned with
     ``"reused": True`` and nothing is trained.
     """
+    if ctx.device != "cpu" and job.kind in BATCHED_KINDS:  # the stacked trainer runs on a GPU
+        return run_batch([job], [ctx], report)[0]
     store = PolicyStore.open(ctx.database_url, ctx.artifact_root)
     try:
         existing = find_existing(store, job)
@@ -348,8 +352,9 @@ def run_batch(jobs: list[JobSpec], ctxs: list[RunContext], report: Report) -> li
 
             trained = train_batched(views, spec, config, episodes=first.episodes,
                                     seeds=[jobs[i].seed for i in todo], rule=rule, progress=progress,
-                                    checkpoints=[_checkpoint(jobs[i], ctxs[i]) for i in todo])
-            batch = {"seeds": [jobs[i].seed for i in todo], "size": len(todo)}
+                                    checkpoints=[_checkpoint(jobs[i], ctxs[i]) for i in todo],
+                                    device=ctxs[0].device)
+            batch = {"seeds": [jobs[i].seed for i in todo], "size": len(todo), "device": ctxs[0].device}
             for i, extra, (result, attempts) in zip(todo, extras, trained, strict=True):
                 meta = extra | _ppo_metadata(result) | {"hyperparameters": config.as_dict(),
                                                         "seed_batch": batch}

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
+from trainer.config import check_device_name
 from trainer.jobs import JobSpec, Report, RunContext, find_existing, run_batch, run_job
 
 KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
@@ -42,7 +43,8 @@ _SECTION_KEYS = {
     "joint": {"goals", "episodes", "goal_episodes", "env_options", "ppo"},
     "gpl": {"goals", "episodes", "env_options", "gpl"},
 }
-_TOP_KEYS = {"name", "env", "seeds", "seed_batch", "alias", "ppo", "network", "env_options", *KINDS}
+_TOP_KEYS = {"name", "env", "seeds", "seed_batch", "device", "alias", "ppo", "network", "env_options",
+             *KINDS}
 
 
 class PlanError(ValueError):
@@ -67,6 +69,8 @@ class Plan:
     seed_batch: int = 1
     """At most this many seeds of one task, interaction or joint job train together in one process
     (``trainer.batched``); 1: a seed at a time."""
+    device: str = "cpu"
+    """Where PPO jobs' networks train: ``cpu``, or ``cuda``/``cuda:N`` (``trainer.batched``)."""
 
     def job(self, job_id: str) -> JobSpec:
         """The job named ``job_id``."""
@@ -275,7 +279,12 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
                     raise PlanError(f"{source}: [gpl]: needs task policies for {[goal]}, "
                                     "which [task] does not train")
                 add("gpl", goal, sections["gpl"], [goal])  # teammates run this goal's task policy
-    return Plan(name, env_name, tuple(seeds), alias, tuple(jobs), depends, seed_batch)
+    device = raw.get("device", "cpu")
+    try:
+        check_device_name(device)
+    except ValueError as exc:
+        raise PlanError(f"{source}: {exc}") from None
+    return Plan(name, env_name, tuple(seeds), alias, tuple(jobs), depends, seed_batch, device)
 
 
 def _gpl_settings(section: dict[str, Any], where: str) -> dict[str, Any]:
@@ -552,6 +561,7 @@ def run_plan(
     only: Sequence[str] | None = None,
     checkpoint_dir: str | Path | None = None,
     checkpoint_every_s: float = 300.0,
+    device: str | None = None,
 ) -> PlanReport:
     """Run every job of ``plan`` whose result is not in the store yet, inputs before their users.
 
@@ -561,6 +571,8 @@ def run_plan(
 
     With ``checkpoint_dir``, PPO jobs (task, interaction, joint) save their state there every
     ``checkpoint_every_s`` seconds, and a job stopped mid-way resumes from its last save.
+
+    ``device`` (default: the plan's) is where PPO jobs train their networks.
     """
     from policy_store.store import PolicyStore
 
@@ -588,7 +600,7 @@ def run_plan(
             notify(job_id, "failed", {"error": report.failed[job_id]})
     base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias,
                       checkpoint_dir=None if checkpoint_dir is None else str(checkpoint_dir),
-                      checkpoint_every_s=checkpoint_every_s)
+                      checkpoint_every_s=checkpoint_every_s, device=device or plan.device)
     # The seeds of one job go together when the executor can (``submit_batch``); a group is
     # submitted once every job of it is ready, which the seeds of a job are at the same time.
     batching = hasattr(executor, "submit_batch")

@@ -196,7 +196,7 @@ def test_a_plans_seeds_train_batched_and_each_registers_its_own_version(tmp_path
         for seed in (0, 1, 2):
             version = store.get_version(report.trained[f"interaction/a0/seed{seed}"])
             assert version.metadata["seed"] == seed
-            assert version.metadata["seed_batch"] == {"seeds": [0, 1, 2], "size": 3}
+            assert version.metadata["seed_batch"] == {"seeds": [0, 1, 2], "size": 3, "device": "cpu"}
             # its partner is its own seed's task policy
             assert list(version.trained_against) == [report.trained[f"task/a0/seed{seed}"]]
         digests = {store.get_version(report.trained[f"task/a0/seed{s}"]).digest for s in (0, 1, 2)}
@@ -237,3 +237,58 @@ def test_a_bad_seed_batch_is_refused(bad: Any) -> None:
     raw = tomllib.loads(TINY.read_text()) | {"seed_batch": bad}
     with pytest.raises(PlanError, match="seed_batch must be a positive integer"):
         parse_plan(raw)
+
+
+# -- the device -----------------------------------------------------------------------------------
+
+
+def test_the_torch_rollout_forward_is_the_numpy_one() -> None:
+    # what a GPU batch runs for its rollouts, checked on the CPU against the numpy path
+    for case in sorted(CASES):
+        views, spec = _views(case, 3)
+        parsed = parse_spec(spec)
+        modules = [init_network(parsed, s) for s in (0, 1, 2)]
+        numpy_nets = StackedNetworks(parsed, modules)
+        torch_nets = StackedNetworks(parsed, modules, rollouts="torch")
+        obs = np.stack([np.asarray(v.reset(seed=i), dtype=np.float32) for i, v in enumerate(views)])
+        for name in ("policy", "value"):
+            np.testing.assert_allclose(torch_nets.numpy_forward(name, obs),
+                                       numpy_nets.numpy_forward(name, obs), rtol=0, atol=1e-5)
+        assert torch_nets.value_of(1, obs[1]) == pytest.approx(numpy_nets.value_of(1, obs[1]), abs=1e-5)
+    with pytest.raises(ValueError, match="rollouts must be"):
+        StackedNetworks(parsed, modules, rollouts="jax")
+
+
+def test_a_device_that_is_not_here_is_refused_with_a_message(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from trainer.batched import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    for bad in ("gpu", "cuda:x", "", 3):
+        with pytest.raises(ValueError, match="device must be 'cpu', 'cuda' or 'cuda:N'"):
+            resolve_device(bad)  # type: ignore[arg-type]
+    with pytest.raises(PlanError, match="device must be"):
+        parse_plan(tomllib.loads(TINY.read_text()) | {"device": "tpu"})
+    if torch.cuda.is_available():
+        return
+    with pytest.raises(ValueError, match="torch sees no CUDA device"):
+        resolve_device("cuda")
+    cmd = [sys.executable, "-c", "from service.cli import main; main()", "train", str(TINY),
+           "--database-url", f"sqlite:///{tmp_path}/s.sqlite", "--device", "cuda"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "torch sees no CUDA device" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr and not (tmp_path / "s.sqlite").exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(),
+                    reason="no CUDA device here: the GPU batch is checked where one is")
+def test_a_gpu_batch_trains_what_the_cpu_batch_trains() -> None:
+    for case in sorted(CASES):
+        views, spec = _views(case, 6)
+        cpu = train_batched(views[:3], spec, ONE_UPDATE, episodes=10, seeds=[0, 1, 2])
+        gpu = train_batched(views[3:], spec, ONE_UPDATE, episodes=10, seeds=[0, 1, 2], device="cuda")
+        for (a, _), (b, _) in zip(cpu, gpu, strict=True):
+            for name, tensor in a.tensors().items():
+                np.testing.assert_allclose(b.tensors()[name], tensor, rtol=0, atol=1e-4, err_msg=name)
