@@ -1,4 +1,5 @@
-"""The Ray executor: the tiny plan through a local Ray instance registers what the local executor does."""
+"""The Ray executor: the tiny plan through a local Ray instance registers what the local executor
+does, its seeds trained as batches (one Ray task per batch) and its goal inference a seed a task."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any
 import pytest
 
 from policy_store.store import PolicyStore
-from trainer.plan import InlineExecutor, load_plan, run_plan
+from trainer.plan import InlineExecutor, parse_plan, run_plan
 
 ray = pytest.importorskip("ray")
 
@@ -41,7 +42,9 @@ def _registered(store: PolicyStore) -> dict[str, tuple[str, tuple[str, ...]]]:
 def test_tiny_plan_through_local_ray_registers_the_same_results(tmp_path: Path, no_ray_left: None) -> None:
     from trainer.ray_executor import LOCAL, RayExecutor
 
-    plan = load_plan(TINY)
+    import tomllib
+
+    plan = parse_plan(tomllib.loads(TINY.read_text()) | {"seeds": [0, 1], "seed_batch": 2})
     (tmp_path / "inline").mkdir()
     (tmp_path / "ray").mkdir()
     inline_url, inline_store = _store(tmp_path / "inline")
@@ -50,9 +53,12 @@ def test_tiny_plan_through_local_ray_registers_the_same_results(tmp_path: Path, 
 
     url, store = _store(tmp_path / "ray")
     events: list[tuple[str, str]] = []
+    batch_sizes: dict[str, int] = {}
 
     def on_event(job_id: str, event: str, details: dict[str, Any]) -> None:
         events.append((job_id, event))
+        if event == "started":
+            batch_sizes[job_id] = details.get("seed_batch", 1)
 
     executor = RayExecutor(LOCAL, num_cpus=2)
     assert ray.is_initialized()
@@ -63,11 +69,14 @@ def test_tiny_plan_through_local_ray_registers_the_same_results(tmp_path: Path, 
     assert report.ok and inline.ok
     assert report.trained == inline.trained  # same jobs, same refs
     assert _registered(store) == _registered(inline_store)  # same seeds: bit-identical weights, lineage
-    assert {j for j, e in events if e == "progress"} >= {"task/a0/seed0", "task/e4/seed0"}
+    assert {j for j, e in events if e == "progress"} >= {"task/a0/seed0", "task/e4/seed1"}
+    assert batch_sizes["task/a0/seed1"] == batch_sizes["joint/e4+a0/seed0"] == 2  # one task each
+    assert batch_sizes["goal_inference/seed1"] == 1
     started = [j for j, e in events if e == "started"]
     finished = [j for j, e in events if e == "finished"]
     # The graph is respected: the interaction job starts only after its task policy is registered.
     assert finished.index("task/a0/seed0") < started.index("interaction/a0/seed0")
-    assert (tmp_path / "ray" / "run" / "task_a0_seed0.png").stat().st_size > 1000  # written by the driver
+    for seed in (0, 1):  # written by the driver, from a batch task's bytes
+        assert (tmp_path / "ray" / "run" / f"task_a0_seed{seed}.png").stat().st_size > 1000
     store.close()
     inline_store.close()
