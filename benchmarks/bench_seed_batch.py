@@ -155,6 +155,23 @@ def _peak_rss_of_ten_cooking_seeds() -> int:
     return max(after, before)
 
 
+COOKING_PLAN_SECONDS_PER_SEED = {"task": 21140, "interaction": 6593, "goal_inference": 2.4, "joint": 3938}
+"""The job wall times of ``trainer/plans/cooking.toml`` for one seed, summed per kind, each job on
+about one core (docs/training-report.md, "The full plan's cost")."""
+
+
+def _projection(speedup: float) -> dict[str, Any]:
+    """CPU-hours of the cooking plan with 10 seeds: one seed's measured cost, times ten, divided by
+    the K = 10 batch's speed-up on a cooking task job measured here (assumed for every PPO kind;
+    goal inference is not batched)."""
+    per_seed = sum(COOKING_PLAN_SECONDS_PER_SEED.values())
+    batched = (per_seed - COOKING_PLAN_SECONDS_PER_SEED["goal_inference"]) / speedup \
+        + COOKING_PLAN_SECONDS_PER_SEED["goal_inference"]
+    return {"one_seed_cpu_s": COOKING_PLAN_SECONDS_PER_SEED, "speedup_k10_task_job": speedup,
+            "ten_seeds_unbatched_cpu_h": round(10 * per_seed / 3600, 1),
+            "ten_seeds_batched_cpu_h": round(10 * batched / 3600, 1), "target_cpu_h": 30}
+
+
 def _welch(a: list[float], b: list[float]) -> dict[str, float]:
     from scipy.stats import ttest_ind
 
@@ -200,6 +217,8 @@ def main() -> None:
         }
     if "cooking" in wanted:
         figures["cooking_10_seeds_peak_rss_kb"] = _peak_rss_of_ten_cooking_seeds()
+        speedup = figures["cooking"]["speedup_k10_vs_unbatched"]
+        figures["cooking_plan_10_seeds_cpu_hours"] = _projection(speedup)
     path = write_result("seed_batch", figures)
     print(f"wrote {path}")
 
