@@ -49,11 +49,12 @@ def test_every_shipped_plan_parses_into_the_papers_graph() -> None:
     # The paper's budgets, but cooking's 10000 (its 6000 left recipes at 81-96%, short of 90%) and
     # bread_tomato's 16000 (85.5% at 10000).
     budgets = {"cooking": 10000, "particle": 200, "foraging": 1000}
-    longer = {"task/bread_tomato/seed0": 16000}
+    longer = {"bread_tomato": 16000}
     for env, episodes in budgets.items():
         plan = load_plan(ROOT / "trainer" / "plans" / f"{env}.toml")
+        assert plan.seeds == tuple(range(10)) and plan.seed_batch == 10  # the paper's ten seeds
         tasks = [j for j in plan.jobs if j.kind == "task"]
-        assert tasks and all(j.episodes == longer.get(j.id, episodes) for j in tasks)
+        assert tasks and all(j.episodes == longer.get(j.goal, episodes) for j in tasks)
         for job in plan.jobs:
             if job.kind != "task":
                 assert plan.depends[job.id] and all(d.startswith("task/") for d in plan.depends[job.id])
