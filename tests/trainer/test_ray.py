@@ -40,9 +40,9 @@ def _registered(store: PolicyStore) -> dict[str, tuple[str, tuple[str, ...]]]:
 
 @pytest.mark.slow
 def test_tiny_plan_through_local_ray_registers_the_same_results(tmp_path: Path, no_ray_left: None) -> None:
-    from trainer.ray_executor import LOCAL, RayExecutor
-
     import tomllib
+
+    from trainer.ray_executor import LOCAL, RayExecutor
 
     plan = parse_plan(tomllib.loads(TINY.read_text()) | {"seeds": [0, 1], "seed_batch": 2})
     (tmp_path / "inline").mkdir()
