@@ -16,6 +16,7 @@ from __future__ import annotations
 import abc
 import hashlib
 import json
+import logging
 import math
 import os
 import struct
@@ -28,6 +29,8 @@ import numpy as np
 
 from policy_store.errors import ArtifactIntegrityError, InvalidInputError
 from policy_store.networks import NetworkSpec, expected_tensors
+
+_log = logging.getLogger(__name__)
 
 # dtypes accepted in weights, with their item sizes; the store keeps float weights only.
 DTYPES = {"F32": 4, "F16": 2}
@@ -207,10 +210,18 @@ class LocalArtifactBackend(ArtifactBackend):
         return self.root / "sha256" / digest[:2] / digest
 
     def put(self, data: bytes) -> str:
+        """Store ``data`` under its digest. A blob already there is kept only if its bytes hash
+        to that digest; a damaged one (a disk fault, a same-size overwrite) is replaced, atomically,
+        so registering the original weights again repairs it."""
         digest = sha256(data)
         path = self._path(digest)
-        if path.exists() and path.stat().st_size == len(data):
-            return digest
+        if path.is_file():
+            try:
+                if sha256(path.read_bytes()) == digest:
+                    return digest
+            except OSError:  # unreadable: written anew below
+                pass
+            _log.warning("artifact %s at %s does not match its digest: replacing it", digest, path)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
         try:

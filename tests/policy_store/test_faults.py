@@ -54,6 +54,25 @@ def test_a_damaged_artifact_is_refused_and_verify_reports_it(
     assert "checked 2 versions: 1 problem(s)" in result.output
 
 
+def test_registering_the_same_weights_again_repairs_a_same_size_corruption(
+    store: PolicyStore, database_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    weights = toy_weights(seed=3)
+    first = store.register("toy", "task", "red", weights, toy_spec(), actor="t")
+    path = _blob_path(store, first.digest)
+    data = path.read_bytes()
+    path.write_bytes(data[:-5] + bytes([data[-5] ^ 0xFF]) + data[-4:])  # same size, other bytes
+    assert path.stat().st_size == len(data) and not store.verify().ok
+    with caplog.at_level("WARNING", logger="policy_store.artifacts"):
+        again = store.register("toy", "task", "red", weights, toy_spec(), actor="t")
+    assert again.digest == first.digest and path.read_bytes() == data  # the blob is whole again
+    assert any("does not match its digest" in r.getMessage() for r in caplog.records)
+    report = store.verify()
+    assert report.ok and report.checked == 2
+    assert store.load(first.ref).version == first
+    assert not [p for p in path.parent.iterdir() if p.name.startswith(".tmp-")]  # no leftovers
+
+
 def _register_many(url: str, root: str, worker: int, count: int, barrier: object) -> None:
     store = PolicyStore.open(url, root)
     barrier.wait()  # type: ignore[attr-defined]
