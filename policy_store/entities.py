@@ -113,7 +113,7 @@ def parse_ref(text: str) -> VersionRef:
     """Parse ``env/kind[/goal]`` optionally followed by ``@N`` (a version) or ``:alias``."""
     if "@" in text:
         base, _, number = text.rpartition("@")
-        if not number.isdigit() or int(number) < 1:
+        if not number.isdigit() or not 1 <= int(number) <= 2**31 - 1:
             raise InvalidInputError(f"invalid version number in {text!r}", "version")
         return VersionRef(parse_policy_id(base), number=int(number))
     if ":" in text:

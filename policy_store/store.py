@@ -13,7 +13,9 @@ import base64
 import functools
 import hashlib
 import hmac
+import inspect
 import random
+import re
 import secrets
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -23,7 +25,7 @@ from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
 from sqlalchemy import Engine, Select, func, select
-from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from policy_store import db
@@ -95,15 +97,54 @@ def _utc_or_none(value: datetime | None) -> datetime | None:
     return None if value is None else _utc(value)
 
 
+INT_MAX = 2**31 - 1
+"""The largest integer the store's columns hold (PostgreSQL ``integer``): version numbers, limits."""
+
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+
+
+def check_arguments(signature: inspect.Signature, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+    """Refuse, before any query, what no database should be sent: control characters in a string
+    (PostgreSQL cannot store NUL at all; names never hold them) and integers out of the columns'
+    range. An InvalidInputError names the argument. Bad input must never read as an outage."""
+    bound = signature.bind_partial(*args, **kwargs)
+    for name, value in bound.arguments.items():
+        if name != "self":
+            _check_value(value, name, 0)
+
+
+def _check_value(value: Any, name: str, depth: int) -> None:
+    if isinstance(value, str):
+        if _CONTROL.search(value):
+            raise InvalidInputError(f"{name}: control characters are not allowed", name)
+    elif isinstance(value, bool):
+        return
+    elif isinstance(value, int):
+        if not -INT_MAX - 1 <= value <= INT_MAX:
+            raise InvalidInputError(f"{name}: {value} is out of range (at most {INT_MAX})", name)
+    elif isinstance(value, PolicyId | VersionRef):
+        for part in vars(value).values():
+            _check_value(part, name, depth + 1)
+    elif isinstance(value, list | tuple) and depth < 2:
+        for item in value:
+            _check_value(item, name, depth + 1)
+
+
 def _domain_errors(fn: Callable[P, R]) -> Callable[P, R]:
-    """Turn driver and connection failures into StoreUnavailableError / StoreNotMigratedError."""
+    """Check the arguments (:func:`check_arguments`), then turn driver and connection failures into
+    StoreUnavailableError / StoreNotMigratedError, and a value the database refuses into
+    InvalidInputError."""
+    signature = inspect.signature(fn)
 
     @functools.wraps(fn)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
         try:
+            check_arguments(signature, args, kwargs)
             return fn(*args, **kwargs)
         except StoreError:
             raise
+        except DataError as exc:  # a value, not the connection: the caller's input
+            raise InvalidInputError(f"the database refused a value: {str(exc.orig).strip()}") from None
         except OperationalError as exc:
             text = str(exc.orig)
             if "no such table" in text or ("does not exist" in text and "relation" in text):

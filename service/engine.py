@@ -33,7 +33,7 @@ import torch
 
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
-from policy_store.store import LoadedPolicy, PolicyStore
+from policy_store.store import INT_MAX, LoadedPolicy, PolicyStore
 from service.blending import Mode, blend_log_columns
 from service.config import ServiceSettings
 from service.errors import (
@@ -353,6 +353,10 @@ class Engine:
         if env is None:
             if not isinstance(name, str) or not name:
                 raise InvalidRequestError("env must be a non-empty string", "env")
+            try:
+                check_name(name, "env")
+            except store_errors.InvalidInputError as exc:
+                raise InvalidRequestError(str(exc), "env") from None
             try:
                 env = self.store.get_environment(name)
             except store_errors.StoreError as exc:
@@ -709,6 +713,7 @@ def _pins(versions: Mapping[str, Any] | None, goals: Sequence[str]) -> dict[str,
 
 
 def _version_number(value: Any, field_name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise InvalidRequestError(f"{field_name}: must be a version number ≥ 1", field_name)
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= INT_MAX:
+        raise InvalidRequestError(f"{field_name}: must be a version number from 1 to "
+                                  f"{INT_MAX}", field_name)
     return value

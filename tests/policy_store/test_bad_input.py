@@ -159,3 +159,20 @@ def test_a_header_that_lies_about_its_offsets_is_refused(store: PolicyStore) -> 
     forged = struct.pack("<Q", len(raw)) + raw + good[8 + n :]
     with pytest.raises(InvalidInputError, match="weights"):
         store.register("toy", "task", "red", forged, toy_spec(), actor="t")
+
+
+@pytest.mark.parametrize(("call", "field"), [
+    (lambda s: s.get_environment("x\x00"), "name"),
+    (lambda s: s.list_versions(env="toy\x00"), "env"),
+    (lambda s: s.resolve("toy/task/red", "prod\x00uction"), "alias"),
+    (lambda s: s.get_version("toy/task/red@1099511627776"), "version"),
+    (lambda s: s.get_version("toy/task/red@18446744073709551616"), "version"),
+    (lambda s: s.list_versions(env="toy", limit=18446744073709551616), "limit"),
+])
+def test_values_no_database_holds_are_bad_input_not_an_outage(store: PolicyStore, call: Any,
+                                                              field: str) -> None:
+    store.register("toy", "task", "red", toy_weights(seed=1), toy_spec(), actor="t")
+    with pytest.raises(InvalidInputError) as caught:
+        call(store)
+    assert caught.value.field == field
+    assert store.get_version("toy/task/red@1").number == 1  # the store still answers

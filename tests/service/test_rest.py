@@ -148,3 +148,35 @@ def test_health_readiness_metrics_and_docs(client: TestClient) -> None:
     missing = client.get("/v1/nothing")
     assert missing.status_code == 404 and missing.headers["content-type"] == "application/problem+json"
     assert client.get("/v1/act").status_code == 405
+
+
+@pytest.mark.parametrize(("change", "field"), [
+    ({"env": "x\u0000"}, "env"),
+    ({"env": "toy\u0007"}, "env"),
+    ({"versions": {"task": 1099511627776}}, "versions.task"),
+    ({"versions": {"task": 18446744073709551616}}, "versions.task"),
+    ({"versions": {"interaction": {"red": 2**31}}}, "versions.interaction.red"),
+    ({"alias": "prod\u0000"}, "alias"),
+])
+def test_values_no_database_holds_are_422_on_every_backend_and_readiness_holds(
+    database_url: str, tmp_path: Any, change: dict[str, Any], field: str
+) -> None:
+    from policy_store.store import PolicyStore
+    from service.config import ServiceSettings
+    from tests.service.conftest import populate
+
+    store = PolicyStore.open(database_url, str(tmp_path / "art"), check_schema=False)
+    store.upgrade()
+    populate(store)
+    engine = Engine(store, ServiceSettings(reload_interval_s=0.05))
+    try:
+        with TestClient(create_app(engine)) as c:
+            for _ in range(3):
+                r = c.post("/v1/act", json=_body(**change))
+                assert r.status_code == 422, r.text
+                assert r.json()["field"] == field
+                assert c.get("/readyz").status_code == 200  # bad input is not an outage
+            assert c.post("/v1/act", json=_body()).status_code == 200
+    finally:
+        engine.stop()
+        store.close()
