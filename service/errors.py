@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import logging
+import math
+import threading
+import time
+import uuid
+
 from policy_store import errors as store_errors
+
+_log = logging.getLogger("coexist.service")
 
 
 class ServiceError(Exception):
@@ -82,9 +90,23 @@ class UnavailableError(ServiceError):
     title = "Unavailable"
 
 
-def from_store_error(exc: store_errors.StoreError, field: str | None = None) -> ServiceError:
-    """The service error for a store error met while serving a request."""
+def from_store_error(exc: store_errors.StoreError, field: str | None = None, *,
+                     public: bool = True) -> ServiceError:
+    """The service error for a store error met while serving a request.
+
+    An outage or a failed verification is told to a client (``public``) without what only the
+    operators should see — the database's host and port, the artifact root's path: a generic
+    detail and an incident id, and the whole message goes to the log under that id (at most one
+    line per kind of failure every few seconds, with a count of the ones in between). The
+    ``coexist`` command, run by an operator, passes ``public=False`` and gets the message itself.
+    """
     message = str(exc)
+    if public and isinstance(exc, store_errors.StoreUnavailableError | store_errors.StoreNotMigratedError
+                             | store_errors.ArtifactIntegrityError):
+        incident = _incidents.record(exc)
+        artifact = isinstance(exc, store_errors.ArtifactIntegrityError)
+        what = "a policy artifact failed verification" if artifact else "the policy store is unavailable"
+        return UnavailableError(f"{what}; retry later, or give the operators incident {incident}", field)
     if isinstance(exc, store_errors.InvalidInputError):
         return InvalidRequestError(message, field or exc.field)
     if isinstance(exc, store_errors.NotFoundError):
@@ -98,6 +120,32 @@ def from_store_error(exc: store_errors.StoreError, field: str | None = None) -> 
     if isinstance(exc, store_errors.ArtifactIntegrityError):
         return UnavailableError(f"policy artifact failed verification: {message}", field)
     return ServiceError(message, field)
+
+
+class _Incidents:
+    """Ids for failures told to clients, and their log lines, rate-limited per kind of failure."""
+
+    def __init__(self, every_s: float = 5.0) -> None:
+        self.every_s = every_s
+        self._lock = threading.Lock()
+        self._last: dict[str, tuple[float, int]] = {}  # kind → (when its last line was logged, since)
+
+    def record(self, exc: Exception) -> str:
+        incident = uuid.uuid4().hex[:12]
+        kind = type(exc).__name__
+        now = time.monotonic()
+        with self._lock:
+            last, suppressed = self._last.get(kind, (-math.inf, 0))
+            if now - last < self.every_s:
+                self._last[kind] = (last, suppressed + 1)
+                return incident
+            self._last[kind] = (now, 0)
+        more = f" ({suppressed} more since the last line)" if suppressed else ""
+        _log.error("incident %s: %s: %s%s", incident, kind, exc, more)
+        return incident
+
+
+_incidents = _Incidents()
 
 
 class ServiceCallError(Exception):

@@ -112,7 +112,7 @@ class LocalRegistry:
         try:
             return fn(*args, **kwargs)
         except StoreError as exc:
-            err = from_store_error(exc)
+            err = from_store_error(exc, public=False)  # an operator's own command: the whole message
             raise ServiceCallError(err.status, err.message, err.field) from None
 
     def environments(self) -> list[dict[str, Any]]:

@@ -180,3 +180,45 @@ def test_values_no_database_holds_are_422_on_every_backend_and_readiness_holds(
     finally:
         engine.stop()
         store.close()
+
+
+def test_an_outage_or_a_bad_artifact_tells_the_client_an_incident_not_the_internals(
+    toy_store: Any, tmp_path: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    pytest.importorskip("psycopg")
+    from pathlib import Path
+
+    from policy_store.store import PolicyStore
+    from service.config import ServiceSettings
+
+    # a PostgreSQL store nothing listens for: the driver's message names the host and the port
+    down = PolicyStore.open("postgresql+psycopg://postgres@127.0.0.1:9/coexist", str(tmp_path / "a"),
+                            check_schema=False)
+    engine = Engine(down, ServiceSettings(reload_interval_s=60))
+    try:
+        with TestClient(create_app(engine)) as c, caplog.at_level("ERROR", logger="coexist.service"):
+            bodies = [c.post("/v1/act", json=_body()) for _ in range(3)]
+    finally:
+        engine.stop()
+        down.close()
+    for r in bodies:
+        assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+        assert "127.0.0.1" not in r.text and ":9" not in r.text
+        assert "the policy store is unavailable" in r.json()["detail"]
+    incident = bodies[0].json()["detail"].rsplit(" ", 1)[1]
+    logged = [rec.getMessage() for rec in caplog.records]
+    assert len(logged) == 1 and incident in logged[0] and "127.0.0.1" in logged[0]  # rate-limited
+
+    # a lost blob: the client is not told where the artifacts live
+    ref = toy_store.get_version("toy/task/blue@1")
+    root = Path(toy_store.artifacts.describe())
+    (root / "sha256" / ref.digest[:2] / ref.digest).unlink()
+    engine = Engine(toy_store, ServiceSettings(reload_interval_s=60))
+    try:
+        with TestClient(create_app(engine)) as c, caplog.at_level("ERROR", logger="coexist.service"):
+            r = c.post("/v1/act", json=_body(goal="blue", others=[]))
+    finally:
+        engine.stop()
+    assert r.status_code == 503 and str(root) not in r.text and ref.digest not in r.text
+    assert "a policy artifact failed verification" in r.json()["detail"]
+    assert any(str(root) in rec.getMessage() for rec in caplog.records)
