@@ -536,10 +536,18 @@ class PolicyStore:
 
         ``expected_version`` makes it a compare-and-set: the alias must currently point at that
         version (0: must not exist yet), or ConflictError is raised and the attempt is audited.
+        The version's artifact is verified first (as a load would): one that fails is a
+        ConflictError, audited, and the alias stays where it was, since every replica following
+        it would lose the policy.
         """
         pid = _as_policy_id(policy)
         check_name(alias, "alias")
         try:
+            target = self.get_version(VersionRef(pid, number=version))
+            try:
+                self.load_version(target)
+            except ArtifactIntegrityError as exc:
+                raise ConflictError(f"{exc}; the alias {pid.name}:{alias} was not moved") from None
             with db.transaction(self._engine, write=True) as s:
                 prow = _policy_row(s, pid, lock=True)
                 vrow = _version_row(s, VersionRef(pid, number=version))

@@ -64,6 +64,9 @@ class EngineStats:
     loads: int = 0
     evictions: int = 0
     reloads: int = 0
+    refused_moves: int = 0
+    """Alias moves onto a version that did not load (its artifact failed verification, or the
+    store was unreachable): the alias kept serving the version before, and the move is retried."""
     poll_failures: int = 0
     last_poll_ok: float = 0.0
     store_reachable: bool = True
@@ -163,6 +166,7 @@ class Engine:
         self._infos: dict[str, _EnvInfo] = {}
         self._aliases_ok: set[str] = set()  # alias names already checked (a request names one)
         self._aliases: dict[tuple[str, str], Any] = {}
+        self._refused: dict[tuple[str, str], int] = {}  # alias → a target it moved to that fails to load
         # (env, alias) → the interaction refs it resolves to; cleared whenever an alias moves.
         self._interaction_refs: dict[tuple[str, str], tuple[dict[str, str], list[str]]] = {}
         self._resolve_lock = threading.Lock()
@@ -494,12 +498,25 @@ class Engine:
                  if current.get(key, _MISSING) != old}
         if not moved:
             return 0
-        for (name, _alias), number in moved.items():
-            if isinstance(number, int):
-                try:
-                    self._loaded(f"{name}@{number}")  # load before the swap
-                except ServiceError:
-                    log.warning("could not preload %s@%s; it will load on first use", name, number)
+        for key, number in list(moved.items()):
+            if not isinstance(number, int):
+                continue
+            try:
+                self._loaded(f"{key[0]}@{number}")  # load before the swap
+                self._refused.pop(key, None)
+            except ServiceError as exc:
+                if not isinstance(self._aliases.get(key), int):
+                    continue  # nothing loaded to keep serving: the alias moves, as it says
+                # Keep serving the version that works until the new one loads; the next poll tries
+                # again. One warning per target, not one per poll.
+                del moved[key]
+                if self._refused.get(key) != number:
+                    self._refused[key] = number
+                    self.stats.refused_moves += 1
+                    log.warning("alias %s:%s moved to %s, which does not load (%s): still serving %s",
+                                key[0], key[1], number, exc.message, self._aliases.get(key))
+        if not moved:
+            return 0
         with self._resolve_lock:
             self._interaction_refs.clear()
             for key, number in moved.items():

@@ -92,6 +92,8 @@ class _EngineCollector(Collector):
             ("coexist_policy_loads", s.loads, "Policies loaded from the store."),
             ("coexist_cache_evictions", s.evictions, "Cache entries evicted (byte budget)."),
             ("coexist_alias_reloads", s.reloads, "Alias moves picked up (hot reload)."),
+            ("coexist_alias_moves_refused", s.refused_moves,
+             "Alias moves onto a version that did not load; the version before kept serving."),
             ("coexist_store_poll_failures", s.poll_failures, "Failed alias polls."),
         ]:
             yield CounterMetricFamily(name, doc, value=value)

@@ -176,6 +176,38 @@ def test_an_alias_move_is_served_after_one_poll(engine: Engine, toy_store: Polic
     assert engine.poll_once() == 0
 
 
+def test_a_move_onto_a_version_that_fails_verification_keeps_the_old_one_serving(
+    engine: Engine, toy_store: PolicyStore, caplog: pytest.LogCaptureFixture
+) -> None:
+    from pathlib import Path
+
+    from policy_store.errors import ConflictError
+
+    assert engine.act(_request()).versions["task"] == "toy/task/red@1"
+    v2 = toy_store.get_version("toy/task/red@2")
+    blob = Path(toy_store.artifacts.describe()) / "sha256" / v2.digest[:2] / v2.digest
+    good = blob.read_bytes()
+    toy_store.set_alias("toy/task/red", "production", 2, actor="op")  # whole when moved ...
+    blob.write_bytes(good[:-4] + b"\x00\x00\x00\x00")  # ... damaged before this replica loads it
+    with caplog.at_level("WARNING", logger="coexist.engine"):
+        for _ in range(3):
+            assert engine.poll_once() == 0
+            assert engine.act(_request()).versions["task"] == "toy/task/red@1"  # still answering
+    warned = [r for r in caplog.records if "does not load" in r.getMessage()]
+    assert len(warned) == 1 and "still serving 1" in warned[0].getMessage()
+    assert engine.stats.refused_moves == 1
+    blob.write_bytes(good)  # repaired: the next poll moves
+    assert engine.poll_once() == 1
+    assert engine.act(_request()).versions["task"] == "toy/task/red@2"
+
+    # and the store refuses the move itself while the artifact fails verification
+    blob.write_bytes(good[:-4] + b"\x00\x00\x00\x00")
+    with pytest.raises(ConflictError, match="failed verification.*was not moved"):
+        toy_store.set_alias("toy/task/red", "staging", 2, actor="op")
+    assert [a for a in toy_store.list_aliases() if a.name == "staging"] == []
+    assert toy_store.audit(action="alias.set_rejected").items  # the refusal is audited
+
+
 def test_hot_reload_under_load_fails_no_request_and_lands_within_two_seconds(
     engine: Engine, toy_store: PolicyStore
 ) -> None:
