@@ -5,6 +5,13 @@ so (by default: when it binds to a non-loopback address). Tokens are checked aga
 hashes; the per-step path caches a positive check for ``token_cache_s`` (1 s) so it costs no
 query per step — registry routes always ask the store, so a revocation takes effect at once there
 and within that second on the per-step path.
+
+**During a store outage** the per-step path keeps accepting a token it checked within the last
+``token_outage_s`` (600 s): inference goes on from loaded policies, and a robot is not stopped by
+a database restart. A token never checked before cannot be verified then, and gets 503 (retry),
+never a 401 (it may be valid). Once the store answers again, every cached token is asked again
+at its next use after ``token_cache_s``, so a revocation made during the outage takes effect
+within that second of the store's return.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ import time
 from fastapi import Request
 
 from policy_store.entities import Token
-from policy_store.errors import StoreError
+from policy_store.errors import StoreError, StoreUnavailableError
 from policy_store.store import PolicyStore
 from service.errors import ForbiddenError, UnauthorizedError, from_store_error
 
@@ -25,9 +32,12 @@ BAD_TOKEN = "a valid bearer token is required"
 class Authenticator:
     """Checks ``Authorization: Bearer ...`` headers for a scope."""
 
-    def __init__(self, store: PolicyStore, *, require_infer: bool, cache_s: float = 1.0) -> None:
-        self.store, self.require_infer, self.cache_s = store, require_infer, cache_s
-        self._cache: dict[str, tuple[Token, float]] = {}
+    def __init__(self, store: PolicyStore, *, require_infer: bool, cache_s: float = 1.0,
+                 outage_s: float = 600.0) -> None:
+        self.store, self.require_infer, self.cache_s, self.outage_s = store, require_infer, cache_s, outage_s
+        self._cache: dict[str, tuple[Token, float, float]] = {}  # key → (token, fresh until, checked at)
+        self.served_in_outage = 0
+        """Checks answered from the cache because the store was unreachable."""
 
     def _token(self, header: str, cached: bool) -> Token:
         scheme, _, secret = header.partition(" ")
@@ -35,12 +45,17 @@ class Authenticator:
             raise UnauthorizedError(BAD_TOKEN)
         secret = secret.strip()
         key = hashlib.sha256(secret.encode()).hexdigest()
-        if cached:
-            hit = self._cache.get(key)
-            if hit is not None and hit[1] > time.monotonic():
-                return hit[0]
+        hit = self._cache.get(key) if cached else None
+        now = time.monotonic()
+        if hit is not None and hit[1] > now:
+            return hit[0]
         try:
             token = self.store.authenticate(secret)
+        except StoreUnavailableError as exc:
+            if hit is not None and now - hit[2] <= self.outage_s:  # known: keeps working
+                self.served_in_outage += 1
+                return hit[0]
+            raise from_store_error(exc) from None  # never seen (or too long ago): 503, retry
         except StoreError as exc:
             raise from_store_error(exc) from None
         if token is None:
@@ -49,7 +64,7 @@ class Authenticator:
         if cached:
             if len(self._cache) > 10_000:
                 self._cache.clear()
-            self._cache[key] = (token, time.monotonic() + self.cache_s)
+            self._cache[key] = (token, now + self.cache_s, now)
         return token
 
     def check(self, header: str | None, scope: str) -> Token | None:

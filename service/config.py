@@ -26,5 +26,8 @@ class ServiceSettings(BaseSettings):
                                   "yes when binding to a non-loopback address.")
     token_cache_s: float = Field(default=1.0, ge=0, le=60,
                                  description="How long the per-step path trusts a checked token.")
+    token_outage_s: float = Field(default=600.0, ge=0, le=86400,
+                                  description="While the store is unreachable, how long after its last "
+                                              "check a known token keeps working on the per-step path.")
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1024,
                                   description="Largest policy upload.")

@@ -109,7 +109,8 @@ def authenticator(engine: Engine, settings: ServiceSettings, require_infer_token
     """The token checker both protocols share; the settings' choice overrides the default."""
     if settings.require_infer_token is not None:
         require_infer_token = settings.require_infer_token
-    return Authenticator(engine.store, require_infer=require_infer_token, cache_s=settings.token_cache_s)
+    return Authenticator(engine.store, require_infer=require_infer_token, cache_s=settings.token_cache_s,
+                         outage_s=settings.token_outage_s)
 
 
 def create_app(engine: Engine, settings: ServiceSettings | None = None, *,

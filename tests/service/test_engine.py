@@ -202,7 +202,7 @@ def test_a_move_onto_a_version_that_fails_verification_keeps_the_old_one_serving
 
     # and the store refuses the move itself while the artifact fails verification
     blob.write_bytes(good[:-4] + b"\x00\x00\x00\x00")
-    with pytest.raises(ConflictError, match="failed verification.*was not moved"):
+    with pytest.raises(ConflictError, match=r"failed verification.*was not moved"):
         toy_store.set_alias("toy/task/red", "staging", 2, actor="op")
     assert [a for a in toy_store.list_aliases() if a.name == "staging"] == []
     assert toy_store.audit(action="alias.set_rejected").items  # the refusal is audited

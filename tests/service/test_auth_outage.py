@@ -1,0 +1,150 @@
+"""Infer tokens through a store outage: a real PostgreSQL behind a TCP proxy on loopback, cut and
+restored. Known tokens keep working from their cache; a token never seen gets 503 (not 401); a
+revocation made while the store was away takes effect within the cache's second of its return."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import make_url
+
+from policy_store.store import PolicyStore
+from service.config import ServiceSettings
+from service.engine import Engine
+from service.rest import create_app
+from tests.service.conftest import populate
+
+OBS = 18
+
+
+class TcpProxy:
+    """Forwards 127.0.0.1:<port> to ``target``; ``cut()`` drops every connection and refuses new
+    ones (the database gone), ``restore()`` accepts again. Stops by itself on ``close()``."""
+
+    def __init__(self, target: tuple[str, int]) -> None:
+        self.target = target
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.listener.settimeout(0.1)
+        self._open = threading.Event()
+        self._open.set()
+        self._closed = threading.Event()
+        self._conns: list[socket.socket] = []
+        self._lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while not self._closed.is_set():
+            try:
+                client, _ = self.listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not self._open.is_set():
+                client.close()  # refused: the server is down
+                continue
+            upstream = socket.create_connection(self.target, timeout=5)
+            upstream.settimeout(None)  # idle pooled connections stay open, as without the proxy
+            client.settimeout(None)
+            with self._lock:
+                self._conns += [client, upstream]
+            for a, b in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    def _pipe(self, src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while data := src.recv(65536):
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                with contextlib.suppress(OSError):
+                    s.close()
+
+    def cut(self) -> None:
+        self._open.clear()
+        with self._lock:
+            conns, self._conns = self._conns, []
+        for s in conns:
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            s.close()
+
+    def restore(self) -> None:
+        self._open.set()
+
+    def close(self) -> None:
+        self._closed.set()
+        self.cut()
+        self.listener.close()
+
+
+@pytest.fixture
+def proxied_store(postgres_database: str, tmp_path: Path) -> Iterator[tuple[PolicyStore, TcpProxy]]:
+    url = make_url(postgres_database)
+    proxy = TcpProxy((url.host or "127.0.0.1", url.port or 5432))
+    through = url.set(host="127.0.0.1", port=proxy.port).render_as_string(hide_password=False)
+    store = PolicyStore.open(through, str(tmp_path / "art"), check_schema=False)
+    store.upgrade()
+    if not store.list_environments():
+        populate(store)
+    try:
+        yield store, proxy
+    finally:
+        store.close()
+        proxy.close()
+
+
+def _act(client: TestClient, token: str) -> Any:
+    return client.post("/v1/act", headers={"authorization": f"Bearer {token}"},
+                       json={"env": "toy", "goal": "red", "observation": [0.5] * OBS, "sample": False})
+
+
+def test_known_tokens_keep_working_through_an_outage_and_revocation_holds_after(
+    proxied_store: tuple[PolicyStore, TcpProxy], tmp_path: Path
+) -> None:
+    store, proxy = proxied_store
+    _, known = store.create_token(f"robot-{time.monotonic_ns()}", ["infer"], actor="op")
+    _, never_used = store.create_token(f"spare-{time.monotonic_ns()}", ["infer"], actor="op")
+    engine = Engine(store, ServiceSettings(reload_interval_s=0.2))
+    settings = ServiceSettings(token_cache_s=0.2, require_infer_token=True)
+    try:
+        with TestClient(create_app(engine, settings)) as client:
+            assert _act(client, known).status_code == 200  # checked once, policies loaded
+            proxy.cut()
+            statuses = []
+            deadline = time.monotonic() + 3.0  # well past the token cache's 0.2 s
+            while time.monotonic() < deadline:
+                statuses.append(_act(client, known).status_code)
+                time.sleep(0.02)
+            assert set(statuses) == {200}, statuses  # every request during the outage answered
+            unknown = _act(client, never_used)
+            assert unknown.status_code == 503 and "retry" in unknown.json()["detail"]
+            assert _act(client, "cx_unknown-to-anyone").status_code == 503  # cannot tell it is bad
+            assert _act(client, "not-even-a-token").status_code == 401  # refused without the store
+            proxy.restore()
+            name = next(t.name for t in store.list_tokens() if t.name.startswith("robot-"))
+            for _ in range(50):  # the pool reconnects once the database is back
+                try:
+                    store.revoke_token(name, actor="op")
+                    break
+                except Exception:
+                    time.sleep(0.1)
+            deadline = time.monotonic() + 5.0
+            while _act(client, known).status_code == 200:
+                assert time.monotonic() < deadline, "a revoked token still works 5 s after"
+                time.sleep(0.05)
+            assert _act(client, known).status_code == 401
+            assert _act(client, never_used).status_code == 200
+    finally:
+        engine.stop()
