@@ -336,10 +336,10 @@ class Engine:
         return response
 
     def _choose(self, probs: list[float], sample: bool, seed: int | None) -> int:
+        if seed is not None and (type(seed) is not int or not 0 <= seed < 2**63):  # checked greedy too
+            raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
         if not sample:
             return max(range(len(probs)), key=probs.__getitem__)
-        if seed is not None and (isinstance(seed, bool) or not 0 <= seed < 2**63):
-            raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
         # random.Random seeds in ~2 µs where a numpy Generator takes ~50 µs; one draw is all we need.
         draw = random.Random(seed).random() if seed is not None else self._rng.random()
         threshold, total = draw * sum(probs), 0.0

@@ -74,6 +74,14 @@ class ConflictError(ServiceError):
     title = "Conflict"
 
 
+class UnsupportedMediaTypeError(ServiceError):
+    """A body that is not sent as JSON where JSON is what the route reads."""
+
+    status = 415
+    grpc_code = "INVALID_ARGUMENT"
+    title = "Unsupported media type"
+
+
 class PayloadTooLargeError(ServiceError):
     """The request body is over the configured limit."""
 

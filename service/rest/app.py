@@ -29,6 +29,7 @@ from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, PayloadTooLargeError, ServiceError
 from service.rest.fastparse import parse_act, parse_batch
+from service.rest.limits import BodyLimit, require_json
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
 from service.rest.registry import registry_router
 
@@ -130,6 +131,8 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     )
     app.state.engine = engine
     app.state.draining = False
+    app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes,
+                       max_upload_bytes=settings.max_upload_bytes)
     registry = CollectorRegistry()
     requests = Counter("coexist_requests", "Requests by route and status.", ["route", "status"],
                        registry=registry)
@@ -141,7 +144,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     app.state.metrics_registry = registry
     problem_responses: dict[int | str, dict[str, Any]] = {
         code: {"model": Problem, "content": {PROBLEM: {}}}
-        for code in (400, 401, 403, 404, 409, 413, 422, 503)
+        for code in (400, 401, 403, 404, 409, 413, 415, 422, 503)
     }
 
     async def read_body(request: Request) -> bytes:
@@ -185,6 +188,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
 
     async def _act(request: Request) -> Response:
         auth.require(request, "infer")
+        require_json(request)
         body = await read_body(request)
         # orjson straight to numpy when the body is plainly valid; pydantic for the rest (its
         # coercions and its errors), as before.
@@ -194,6 +198,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
 
     async def _act_batch(request: Request) -> Response:
         auth.require(request, "infer")
+        require_json(request)
         body = await read_body(request)
         reqs = parse_batch(body)
         if reqs is None:

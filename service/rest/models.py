@@ -8,7 +8,9 @@ from service.schema import ActRequest, OtherAgent
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: a number is a JSON number ("0.5" and true are not), an integer is an integer, a
+    # boolean a boolean; no unknown keys
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class OtherAgentIn(_Strict):

@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
 from policy_store.store import PolicyStore
@@ -91,13 +92,16 @@ class TcpProxy:
 
 @pytest.fixture
 def proxied_store(postgres_database: str, tmp_path: Path) -> Iterator[tuple[PolicyStore, TcpProxy]]:
+    admin = create_engine(postgres_database)
+    with admin.begin() as conn:  # the session's database, emptied: this test's store alone
+        conn.execute(text("DROP SCHEMA public CASCADE; CREATE SCHEMA public"))
+    admin.dispose()
     url = make_url(postgres_database)
     proxy = TcpProxy((url.host or "127.0.0.1", url.port or 5432))
     through = url.set(host="127.0.0.1", port=proxy.port).render_as_string(hide_password=False)
     store = PolicyStore.open(through, str(tmp_path / "art"), check_schema=False)
     store.upgrade()
-    if not store.list_environments():
-        populate(store)
+    populate(store)
     try:
         yield store, proxy
     finally:

@@ -222,3 +222,54 @@ def test_an_outage_or_a_bad_artifact_tells_the_client_an_incident_not_the_intern
     assert r.status_code == 503 and str(root) not in r.text and ref.digest not in r.text
     assert "a policy artifact failed verification" in r.json()["detail"]
     assert any(str(root) in rec.getMessage() for rec in caplog.records)
+
+
+@pytest.mark.parametrize(("change", "field"), [
+    ({"observation": ["0.5"] * OBS}, "observation[0]"),
+    ({"observation": [True] * OBS}, "observation[0]"),
+    ({"seed": "7"}, "seed"),
+    ({"seed": True}, "seed"),
+    ({"seed": -1, "sample": False}, "seed"),  # checked when greedy too
+    ({"sample": 1}, "sample"),
+    ({"others": [{"id": "a", "observation": _obs(1), "goal": 3}]}, "others[0].goal"),
+])
+def test_types_are_strict_as_documented(client: TestClient, change: dict[str, Any], field: str) -> None:
+    r = client.post("/v1/act", json=_body(**change))
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] == field
+    batch = client.post("/v1/act/batch", json={"requests": [_body(), _body(**change)]})
+    assert batch.status_code == 422 and batch.json()["field"] == f"requests[1].{field}"
+
+
+def test_a_body_not_declared_json_is_415(client: TestClient) -> None:
+    raw = json.dumps(_body()).encode()
+    form = "application/x-www-form-urlencoded"
+    for headers in ({"content-type": "text/plain"}, {}, {"content-type": form}):
+        for route in ("/v1/act", "/v1/act/batch"):
+            r = client.post(route, content=raw, headers=headers)
+            assert r.status_code == 415, (route, headers, r.text)
+            assert r.headers["content-type"] == "application/problem+json"
+            assert r.json()["field"] == "content-type"
+    ok = client.post("/v1/act", content=raw, headers={"content-type": "application/json; charset=utf-8"})
+    assert ok.status_code == 200
+
+
+def test_every_route_has_the_body_limit(client: TestClient, engine: Engine) -> None:
+    _, secret = engine.store.create_token("limits-writer", ["write"], actor="op")
+    auth = {"authorization": f"Bearer {secret}", "content-type": "application/json"}
+    route = "/v1/policies/toy/task/red/aliases/limits"
+    pad = b"x" * (5 * 1024 * 1024)  # over the 4 MiB default
+    r = client.put(route, content=b'{"version": 1, "pad": "' + pad + b'"}', headers=auth)
+    assert r.status_code == 413 and r.headers["content-type"] == "application/problem+json"
+
+    def chunks() -> Iterator[bytes]:  # no Content-Length: counted as it arrives
+        yield b'{"version": 1, "pad": "'
+        for _ in range(500):
+            yield b"x" * 10_000
+        yield b'"}'
+
+    r = client.put(route, content=chunks(), headers=auth)
+    assert r.status_code == 413, r.text
+    assert [a for a in engine.store.list_aliases() if a.name == "limits"] == []  # nothing written
+    assert client.put(route, json={"version": 1}, headers=auth).status_code == 200
+    assert client.get("/healthz").status_code == 200
