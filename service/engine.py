@@ -47,6 +47,9 @@ from service.schema import ActRequest, ActResponse, OtherAgent, OtherResult
 from service.stacked import StackedPolicies
 
 log = logging.getLogger("coexist.engine")
+
+MAX_FOLLOWED_ALIASES = 4096
+"""Most (policy, alias) pairs the engine follows; what requests name beyond it is forgotten first."""
 GOAL_PROBS_TOLERANCE = 1e-3
 MAX_ID_LENGTH = 128
 _MISSING = object()  # an alias (or policy) that does not exist — cached too, and re-polled
@@ -390,13 +393,22 @@ class Engine:
         number = self._aliases.get(key)
         if number is None:
             number = self._resolve_now(pid, alias)
-            self._aliases[key] = number
+            self._remember_alias(key, number)
         if number is _MISSING:
             raise NotFoundError(f"no version of {pid.name} under alias {alias!r}", field_name)
         if number is _DEPRECATED:
             raise from_store_error(store_errors.DeprecatedVersionError(
                 f"alias {pid.name}:{alias} points at a deprecated version"), field_name)
         return f"{pid.name}@{number}"
+
+    def _remember_alias(self, key: tuple[str, str], number: Any) -> None:
+        """Keep what ``key`` resolves to, for the poller to follow. Bounded: every alias name a
+        request names would otherwise stay for good (and be polled); past the bound the oldest
+        unknown names go first, then the oldest of the rest (they resolve again when next asked)."""
+        if len(self._aliases) >= MAX_FOLLOWED_ALIASES:
+            stale = next((k for k, v in list(self._aliases.items()) if v is _MISSING), None)
+            self._aliases.pop(stale if stale is not None else next(iter(self._aliases)), None)
+        self._aliases[key] = number
 
     def _resolve_now(self, pid: PolicyId, alias: str) -> Any:
         try:
@@ -488,8 +500,13 @@ class Engine:
             table = self.store.list_aliases()
         except store_errors.StoreError as exc:
             self.stats.poll_failures += 1
+            if self.stats.store_reachable:  # one line when it goes, one when it is back
+                log.warning("the store is unreachable: serving the policies already loaded until it "
+                            "is back (%s: %s)", type(exc).__name__, exc)
             self._note_store_error(exc)
             return 0
+        if not self.stats.store_reachable:
+            log.warning("the store is reachable again")
         self.stats.store_reachable = True
         self.stats.last_poll_ok = time.time()
         current = {(a.policy.name, a.name): (_DEPRECATED if a.version_deprecated else a.version)

@@ -176,6 +176,8 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
                 response = validation_problem(exc.errors())
             finally:
                 in_flight.dec()
+            if app.state.draining:  # clients on keep-alive move to another replica, not a closed socket
+                response.headers["connection"] = "close"
             counter = counters.get(response.status_code)
             if counter is None:
                 counter = counters[response.status_code] = requests.labels(

@@ -253,3 +253,45 @@ def test_the_cache_stays_within_its_byte_budget(toy_store: PolicyStore) -> None:
     assert tight.stats.evictions > 0
     assert unlimited.stats.evictions == 0
     assert tight.loaded_bytes < unlimited.loaded_bytes
+
+
+def test_the_aliases_followed_are_bounded_unknown_names_first(
+    engine: Engine, toy_store: PolicyStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.engine as engine_module
+
+    monkeypatch.setattr(engine_module, "MAX_FOLLOWED_ALIASES", 50)
+    assert engine.act(_request()).versions["task"] == "toy/task/red@1"
+    for i in range(300):  # a client naming a new alias every step
+        with pytest.raises(NotFoundError):
+            engine.act(_request(alias=f"nobody-{i}"))
+    assert len(engine._aliases) <= 50
+    assert ("toy/task/red", "production") in engine._aliases  # what is served stays followed
+    toy_store.set_alias("toy/task/red", "production", 2, actor="op")
+    assert engine.poll_once() >= 1
+    assert engine.act(_request()).versions["task"] == "toy/task/red@2"
+
+
+def test_an_outage_and_the_recovery_are_one_log_line_each(
+    engine: Engine, toy_store: PolicyStore, monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture
+) -> None:
+    from policy_store.errors import StoreUnavailableError
+
+    engine.act(_request())
+    real = toy_store.list_aliases
+
+    def down() -> object:
+        raise StoreUnavailableError("the database is unavailable: test")
+
+    with caplog.at_level("WARNING", logger="coexist.engine"):
+        monkeypatch.setattr(toy_store, "list_aliases", down)
+        for _ in range(5):
+            engine.poll_once()
+            assert engine.act(_request()).probs  # loaded policies keep answering
+        monkeypatch.setattr(toy_store, "list_aliases", real)
+        for _ in range(3):
+            engine.poll_once()
+    lines = [r.getMessage() for r in caplog.records]
+    assert sum("unreachable" in m for m in lines) == 1 and sum("reachable again" in m for m in lines) == 1
+    assert engine.stats.poll_failures == 5 and engine.stats.store_reachable

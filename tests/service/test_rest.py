@@ -273,3 +273,10 @@ def test_every_route_has_the_body_limit(client: TestClient, engine: Engine) -> N
     assert [a for a in engine.store.list_aliases() if a.name == "limits"] == []  # nothing written
     assert client.put(route, json={"version": 1}, headers=auth).status_code == 200
     assert client.get("/healthz").status_code == 200
+
+
+def test_while_draining_answers_close_their_connection(client: TestClient) -> None:
+    assert client.post("/v1/act", json=_body()).headers.get("connection") != "close"
+    client.app.state.draining = True  # type: ignore[attr-defined]
+    r = client.post("/v1/act", json=_body())
+    assert r.status_code == 200 and r.headers["connection"] == "close"
