@@ -67,6 +67,19 @@ class Authenticator:
             self._cache[key] = (token, now + self.cache_s, now)
         return token
 
+    def answers_without_store(self, header: str | None, scope: str) -> bool:
+        """Whether :meth:`check` can answer from what it holds (no query): an open infer scope,
+        a malformed header, or a token checked within the last ``cache_s``."""
+        if scope == "infer" and not self.require_infer:
+            return True
+        scheme, _, secret = (header or "").partition(" ")
+        if scheme.lower() != "bearer" or not secret.strip():
+            return True
+        if scope != "infer":  # registry routes always ask the store
+            return False
+        hit = self._cache.get(hashlib.sha256(secret.strip().encode()).hexdigest())
+        return hit is not None and hit[1] > time.monotonic()
+
     def check(self, header: str | None, scope: str) -> Token | None:
         """The token of an ``Authorization`` header value if it grants ``scope``.
 

@@ -26,6 +26,9 @@ class ServiceSettings(BaseSettings):
                                   "yes when binding to a non-loopback address.")
     token_cache_s: float = Field(default=1.0, ge=0, le=60,
                                  description="How long the per-step path trusts a checked token.")
+    store_wait_s: float = Field(default=5.0, gt=0, le=300,
+                                description="Longest a step waits for the store (a lookup or a load) "
+                                            "before it is a 503; the event loop never waits on it.")
     token_outage_s: float = Field(default=600.0, ge=0, le=86400,
                                   description="While the store is unreachable, how long after its last "
                                               "check a known token keeps working on the per-step path.")

@@ -48,6 +48,11 @@ from service.stacked import StackedPolicies
 
 log = logging.getLogger("coexist.engine")
 
+
+class StoreNeeded(Exception):
+    """A step that needs the store (a lookup or a load): :meth:`Engine.act_cached` does not do it."""
+
+
 MAX_FOLLOWED_ALIASES = 4096
 """Most (policy, alias) pairs the engine follows; what requests name beyond it is forgotten first."""
 GOAL_PROBS_TOLERANCE = 1e-3
@@ -169,6 +174,7 @@ class Engine:
         self._infos: dict[str, _EnvInfo] = {}
         self._aliases_ok: set[str] = set()  # alias names already checked (a request names one)
         self._aliases: dict[tuple[str, str], Any] = {}
+        self._local = threading.local()  # no_store: act_cached is running in this thread
         self._refused: dict[tuple[str, str], int] = {}  # alias → a target it moved to that fails to load
         # (env, alias) → the interaction refs it resolves to; cleared whenever an alias moves.
         self._interaction_refs: dict[tuple[str, str], tuple[dict[str, str], list[str]]] = {}
@@ -221,6 +227,23 @@ class Engine:
         except ServiceError:
             self.stats.errors += 1
             raise
+
+    def act_cached(self, request: ActRequest) -> ActResponse | None:
+        """:meth:`act` when the step needs nothing from the store (every environment, alias and
+        policy it reads is loaded), else None — for the event loop, which must never wait on the
+        database: the caller then runs :meth:`act` off the loop (``service.offloop``)."""
+        self._local.no_store = True
+        try:
+            return self.act(request)
+        except StoreNeeded:
+            self.stats.requests -= 1  # the act that follows counts it
+            return None
+        finally:
+            self._local.no_store = False
+
+    def _store_allowed(self) -> None:
+        if getattr(self._local, "no_store", False):
+            raise StoreNeeded
 
     def act_batch(self, requests: Sequence[ActRequest]) -> list[ActResponse]:
         """Answer many steps in order; a bad item fails the whole batch, naming its index."""
@@ -365,6 +388,7 @@ class Engine:
             except store_errors.InvalidInputError as exc:
                 raise InvalidRequestError(str(exc), "env") from None
             try:
+                self._store_allowed()
                 env = self.store.get_environment(name)
             except store_errors.StoreError as exc:
                 self._note_store_error(exc)
@@ -412,6 +436,7 @@ class Engine:
 
     def _resolve_now(self, pid: PolicyId, alias: str) -> Any:
         try:
+            self._store_allowed()
             return self.store.resolve(pid, alias).number
         except store_errors.NotFoundError:
             return _MISSING
@@ -426,6 +451,7 @@ class Engine:
         loaded = self._cache.get(key)
         if loaded is None:
             try:
+                self._store_allowed()
                 loaded = self.store.load(ref)
             except store_errors.NotFoundError as exc:
                 raise NotFoundError(str(exc), "versions") from None

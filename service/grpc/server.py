@@ -36,6 +36,7 @@ from service.errors import InvalidRequestError, ServiceError
 from service.grpc import registry
 from service.grpc._generated.coexist.v1 import inference_pb2 as pb
 from service.grpc.registry import authorization
+from service.offloop import StoreCalls
 from service.schema import ActRequest, ActResponse, OtherAgent
 
 log = logging.getLogger("coexist.grpc")
@@ -227,12 +228,17 @@ class InferenceServicer:
     def __init__(self, engine: Engine, executor: ThreadPoolExecutor, auth: Authenticator | None = None
                  ) -> None:
         self.engine, self._executor, self.auth = engine, executor, auth
+        self._calls = StoreCalls(engine, engine.settings.store_wait_s)  # store I/O off the loop
 
     async def _authorize(self, context: grpc.aio.ServicerContext) -> None:
         """The infer scope, when the service requires a token for it (as REST's /v1/act)."""
         if self.auth is not None and self.auth.require_infer:
+            header = authorization(context)
             try:
-                self.auth.check(authorization(context), "infer")
+                if self.auth.answers_without_store(header, "infer"):
+                    self.auth.check(header, "infer")
+                else:
+                    await self._calls.run(self.auth.check, header, "infer")
             except ServiceError as exc:
                 await _abort(context, exc)
 
@@ -243,7 +249,7 @@ class InferenceServicer:
         if isinstance(request, _Malformed):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.error)
         try:
-            return _act(self.engine, request)
+            return encode_response(await self._calls.act(decode_request(request)))
         except ServiceError as exc:
             await _abort(context, exc)
 
@@ -271,8 +277,9 @@ class InferenceServicer:
                 await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"steps[{step}]: {msg.error}")
             try:
                 if episode is None:
-                    episode = _Episode.start(self.engine, msg)
-                answer = _stream_step(self.engine, episode, msg)
+                    episode = await self._calls.run(_Episode.start, self.engine, msg)
+                answer = encode_response(await self._calls.act(episode.request(msg)))
+                episode.step += 1
             except ServiceError as exc:
                 where = f"steps[{step}]" + (f".{exc.field}" if exc.field else "")
                 await _abort(context, type(exc)(f"steps[{step}]: {exc.message}", where))
@@ -280,19 +287,9 @@ class InferenceServicer:
             step += 1
 
 
-def _act(engine: Engine, msg: Any) -> Any:
-    return encode_response(engine.act(decode_request(msg)))
-
-
 def _act_batch(engine: Engine, msg: Any) -> Any:
     responses = engine.act_batch([decode_request(r) for r in msg.requests])
     return pb.ActBatchResponse(responses=[encode_response(r) for r in responses])
-
-
-def _stream_step(engine: Engine, episode: _Episode, msg: Any) -> Any:
-    answer = encode_response(engine.act(episode.request(msg)))
-    episode.step += 1
-    return answer
 
 
 # -- the server ------------------------------------------------------------------------------

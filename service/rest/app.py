@@ -28,6 +28,7 @@ from service.auth import Authenticator
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, PayloadTooLargeError, ServiceError
+from service.offloop import StoreCalls
 from service.rest.fastparse import parse_act, parse_batch
 from service.rest.limits import BodyLimit, require_json
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
@@ -131,6 +132,8 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     )
     app.state.engine = engine
     app.state.draining = False
+    calls = StoreCalls(engine, settings.store_wait_s)
+    app.state.store_calls = calls
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes,
                        max_upload_bytes=settings.max_upload_bytes)
     registry = CollectorRegistry()
@@ -188,18 +191,25 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
 
         return run
 
+    async def authorize(request: Request) -> None:
+        """The infer scope; a check that needs the store runs off the loop (``service.offloop``)."""
+        if auth.answers_without_store(request.headers.get("authorization"), "infer"):
+            auth.require(request, "infer")
+        else:
+            await calls.run(auth.require, request, "infer")
+
     async def _act(request: Request) -> Response:
-        auth.require(request, "infer")
+        await authorize(request)
         require_json(request)
         body = await read_body(request)
         # orjson straight to numpy when the body is plainly valid; pydantic for the rest (its
-        # coercions and its errors), as before.
+        # errors), as before.
         req = parse_act(body) or ActRequestIn.model_validate_json(body).to_request()
-        answer = engine.act(req)
+        answer = await calls.act(req)
         return Response(orjson.dumps(answer.to_dict()), media_type="application/json")
 
     async def _act_batch(request: Request) -> Response:
-        auth.require(request, "infer")
+        await authorize(request)
         require_json(request)
         body = await read_body(request)
         reqs = parse_batch(body)

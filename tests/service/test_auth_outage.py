@@ -1,6 +1,10 @@
-"""Infer tokens through a store outage: a real PostgreSQL behind a TCP proxy on loopback, cut and
-restored. Known tokens keep working from their cache; a token never seen gets 503 (not 401); a
-revocation made while the store was away takes effect within the cache's second of its return."""
+"""A store that goes away or hangs: a real PostgreSQL behind a TCP proxy on loopback.
+
+- Cut and restored: known infer tokens keep working from their cache; a token never seen gets
+  503 (not 401); a revocation made while the store was away takes effect within the cache's
+  second of its return.
+- Hung (connections open, nothing forwarded): a step that needs the store is a 503 after
+  ``COEXIST_STORE_WAIT_S``, while health and every step of loaded policies go on answering."""
 
 from __future__ import annotations
 
@@ -38,6 +42,7 @@ class TcpProxy:
         self._open = threading.Event()
         self._open.set()
         self._closed = threading.Event()
+        self._hung = threading.Event()
         self._conns: list[socket.socket] = []
         self._lock = threading.Lock()
         threading.Thread(target=self._accept, daemon=True).start()
@@ -64,6 +69,8 @@ class TcpProxy:
     def _pipe(self, src: socket.socket, dst: socket.socket) -> None:
         try:
             while data := src.recv(65536):
+                while self._hung.is_set() and not self._closed.is_set():
+                    time.sleep(0.01)  # holds the bytes: the database seems to hang
                 dst.sendall(data)
         except OSError:
             pass
@@ -83,6 +90,11 @@ class TcpProxy:
 
     def restore(self) -> None:
         self._open.set()
+        self._hung.clear()
+
+    def hang(self) -> None:
+        """Keep every connection open but forward nothing (a database that stops answering)."""
+        self._hung.set()
 
     def close(self) -> None:
         self._closed.set()
@@ -150,5 +162,41 @@ def test_known_tokens_keep_working_through_an_outage_and_revocation_holds_after(
                 time.sleep(0.05)
             assert _act(client, known).status_code == 401
             assert _act(client, never_used).status_code == 200
+    finally:
+        engine.stop()
+
+
+def test_a_hung_database_costs_the_step_that_needs_it_a_503_not_the_server(
+    proxied_store: tuple[PolicyStore, TcpProxy]
+) -> None:
+    store, proxy = proxied_store
+    engine = Engine(store, ServiceSettings(reload_interval_s=0.2))
+    settings = ServiceSettings(store_wait_s=1.0, require_infer_token=False)
+    try:
+        with TestClient(create_app(engine, settings)) as client:
+            assert _act(client, "").status_code == 200  # red's policies loaded
+            proxy.hang()
+            slow: dict[str, Any] = {}
+
+            def needs_the_store() -> None:  # blue's task policy is not loaded
+                t = time.monotonic()
+                slow["response"] = client.post("/v1/act", json={
+                    "env": "toy", "goal": "blue", "observation": [0.5] * OBS, "sample": False})
+                slow["s"] = time.monotonic() - t
+
+            thread = threading.Thread(target=needs_the_store)
+            thread.start()
+            time.sleep(0.2)
+            worst = 0.0
+            while thread.is_alive():  # meanwhile: health and loaded policies answer at once
+                t = time.monotonic()
+                assert client.get("/healthz").status_code == 200
+                assert _act(client, "").status_code == 200
+                worst = max(worst, time.monotonic() - t)
+            thread.join()
+            assert slow["response"].status_code == 503, slow["response"].text
+            assert "did not answer within 1 s" in slow["response"].json()["detail"]
+            assert 0.9 <= slow["s"] < 3.0 and worst < 0.5, (slow["s"], worst)
+            proxy.restore()
     finally:
         engine.stop()

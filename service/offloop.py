@@ -1,0 +1,51 @@
+"""Store I/O off the event loop, bounded in time, for the adapters that run on one (REST, gRPC).
+
+A step whose environment, aliases and policies are all loaded is answered on the loop, as
+before: no thread hop (:meth:`Engine.act_cached`). A step that must ask the store — a first
+request, a policy not loaded yet — runs on a small pool of its own, and waits at most
+``COEXIST_STORE_WAIT_S``: a database that hangs then costs that request a 503, not the whole
+server. The thread keeps waiting for the database and fills the cache if it answers; the pool is
+small, so a hung database holds a few threads, never the loop. Token checks that need the store
+go the same way.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
+
+from service.engine import Engine
+from service.errors import UnavailableError
+from service.schema import ActRequest, ActResponse
+
+T = TypeVar("T")
+
+
+class StoreCalls:
+    """Where the adapters run what needs the store."""
+
+    def __init__(self, engine: Engine, wait_s: float, threads: int = 4) -> None:
+        self.engine, self.wait_s = engine, wait_s
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="coexist-store")
+
+    async def act(self, request: ActRequest) -> ActResponse:
+        """The step's answer; on the loop when nothing needs the store."""
+        answer = self.engine.act_cached(request)
+        if answer is not None:
+            return answer
+        return await self.run(self.engine.act, request)
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` on the store pool, within ``wait_s`` or an UnavailableError (503)."""
+        loop = asyncio.get_running_loop()
+        try:
+            return await asyncio.wait_for(loop.run_in_executor(self._pool, fn, *args), self.wait_s)
+        except TimeoutError:
+            raise UnavailableError(f"the policy store did not answer within {self.wait_s:g} s; "
+                                   "retry") from None
+
+    def close(self) -> None:
+        """Stop taking work; threads still waiting on a hung database are left to it."""
+        self._pool.shutdown(wait=False, cancel_futures=True)
