@@ -26,6 +26,13 @@ class ServiceSettings(BaseSettings):
                                   "yes when binding to a non-loopback address.")
     token_cache_s: float = Field(default=1.0, ge=0, le=60,
                                  description="How long the per-step path trusts a checked token.")
+    body_read_s: float = Field(default=10.0, gt=0, le=600,
+                               description="Longest a request body may take to arrive (408 beyond).")
+    max_connections: int = Field(default=1024, ge=1, le=1_000_000,
+                                 description="Connections and requests the REST server holds at once; "
+                                             "503 beyond (uvicorn's limit_concurrency).")
+    keep_alive_s: float = Field(default=5.0, gt=0, le=600,
+                                description="How long an idle keep-alive connection stays open.")
     store_wait_s: float = Field(default=5.0, gt=0, le=300,
                                 description="Longest a step waits for the store (a lookup or a load) "
                                             "before it is a 503; the event loop never waits on it.")

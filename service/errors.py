@@ -74,6 +74,14 @@ class ConflictError(ServiceError):
     title = "Conflict"
 
 
+class RequestTimeoutError(ServiceError):
+    """The request's body did not arrive in time."""
+
+    status = 408
+    grpc_code = "DEADLINE_EXCEEDED"
+    title = "Request timeout"
+
+
 class UnsupportedMediaTypeError(ServiceError):
     """A body that is not sent as JSON where JSON is what the route reads."""
 

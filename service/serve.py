@@ -61,6 +61,8 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
     config = uvicorn.Config(app, host=options.rest_host, port=options.rest_port,
                             log_level=options.log_level, access_log=False,
                             timeout_graceful_shutdown=int(max(1, options.grace_s)),
+                            limit_concurrency=settings.max_connections,
+                            timeout_keep_alive=int(max(1, settings.keep_alive_s)),
                             lifespan="off")
     rest = _Server(config)
     grpc_server: Any = None

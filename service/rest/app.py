@@ -135,7 +135,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     calls = StoreCalls(engine, settings.store_wait_s)
     app.state.store_calls = calls
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes,
-                       max_upload_bytes=settings.max_upload_bytes)
+                       max_upload_bytes=settings.max_upload_bytes, body_read_s=settings.body_read_s)
     registry = CollectorRegistry()
     requests = Counter("coexist_requests", "Requests by route and status.", ["route", "status"],
                        registry=registry)
@@ -147,7 +147,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     app.state.metrics_registry = registry
     problem_responses: dict[int | str, dict[str, Any]] = {
         code: {"model": Problem, "content": {PROBLEM: {}}}
-        for code in (400, 401, 403, 404, 409, 413, 415, 422, 503)
+        for code in (400, 401, 403, 404, 408, 409, 413, 415, 422, 503)
     }
 
     async def read_body(request: Request) -> bytes:

@@ -4,19 +4,25 @@
   ``Content-Length`` without reading a byte, and a body sent without one (chunked) as soon as the
   bytes read pass the limit. The limit is ``COEXIST_MAX_BODY_BYTES`` for every route but policy
   uploads (``POST /v1/versions``), which have ``COEXIST_MAX_UPLOAD_BYTES``.
+- **Body time.** A body must arrive within ``COEXIST_BODY_READ_S`` (10 s) of the request's
+  start: one trickled in, or one whose sender went quiet, is a 408, so half-sent requests cannot
+  pile up. A client that goes away mid-body is one DEBUG line, not a traceback.
 - **JSON where JSON is read.** The per-step routes read JSON only: another declared media type, or
   none, is a 415 (:func:`require_json`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import logging
+import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
 import orjson
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 
-from service.errors import PayloadTooLargeError, UnsupportedMediaTypeError
+from service.errors import PayloadTooLargeError, RequestTimeoutError, ServiceError, UnsupportedMediaTypeError
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -27,15 +33,21 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 UPLOAD_ROUTES = {("POST", "/v1/versions")}
 
 
-class _TooLarge(Exception):
-    pass
+log = logging.getLogger("coexist.rest")
+
+
+class _Refused(Exception):
+    def __init__(self, error: ServiceError) -> None:
+        self.error = error
 
 
 class BodyLimit:
-    """413 for any request body over its route's limit."""
+    """413 for any request body over its route's limit, 408 for one that takes too long."""
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int, max_upload_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_body_bytes: int, max_upload_bytes: int,
+                 body_read_s: float = 10.0) -> None:
         self.app, self.max_body, self.max_upload = app, max_body_bytes, max_upload_bytes
+        self.body_read_s = body_read_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -44,17 +56,22 @@ class BodyLimit:
         limit = self.max_upload if (scope["method"], scope["path"]) in UPLOAD_ROUTES else self.max_body
         declared = dict(scope.get("headers") or []).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
-            await _problem(send, f"the body has {int(declared)} bytes; the limit is {limit}")
+            detail = f"the body has {int(declared)} bytes; the limit is {limit}"
+            await _problem(send, PayloadTooLargeError(detail))
             return
-        seen, started = 0, False
+        seen, started, deadline = 0, False, time.monotonic() + self.body_read_s
 
         async def counted() -> Message:
             nonlocal seen
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise _Refused(RequestTimeoutError(
+                    f"the body did not arrive within {self.body_read_s:g} s")) from None
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > limit:
-                    raise _TooLarge
+                    raise _Refused(PayloadTooLargeError(f"the body is over the limit of {limit} bytes"))
             return message
 
         async def watched(message: Message) -> None:
@@ -64,16 +81,18 @@ class BodyLimit:
 
         try:
             await self.app(scope, counted, watched)
-        except _TooLarge:
+        except _Refused as refused:
             if started:  # the route already answered part of it: nothing more can be said
                 raise
-            await _problem(send, f"the body is over the limit of {limit} bytes")
+            await _problem(send, refused.error)
+        except ClientDisconnect:
+            log.debug("%s %s: the client went away before its body was read", scope["method"],
+                      scope["path"])
 
 
-async def _problem(send: Send, detail: str) -> None:
-    error = PayloadTooLargeError(detail)
-    body = orjson.dumps({"type": "urn:coexist:problem:payload-too-large", "title": error.title,
-                         "status": error.status, "detail": detail})
+async def _problem(send: Send, error: ServiceError) -> None:
+    body = orjson.dumps({"type": f"urn:coexist:problem:{error.title.lower().replace(' ', '-')}",
+                         "title": error.title, "status": error.status, "detail": error.message})
     await send({"type": "http.response.start", "status": error.status,
                 "headers": [(b"content-type", b"application/problem+json"),
                             (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
