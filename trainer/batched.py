@@ -39,12 +39,12 @@ from torch.nn import functional as F
 from policy_store.networks import NetworkSpec, build_loaded_module, parse_spec
 from trainer.checkpoint import (
     Checkpoint,
-    CheckpointError,
     Saved,
     generator_tensor,
     history_from_json,
     history_to_json,
     random_streams,
+    reset_as_saved,
     restore_random_streams,
 )
 from trainer.config import check_device_name
@@ -711,10 +711,5 @@ def _resume_seed(r: _Seed, i: int, saved: Saved, nets: StackedNetworks, adam: St
     r.done, r.abandoned, r.saved_done = bool(state["done"]), bool(state["abandoned"]), bool(state["done"])
     if r.done:
         return
-    restore_random_streams(r.env, runner["env_streams"])
-    observation = np.array(r.env.reset(), dtype=np.float32)
-    if not np.array_equal(observation, t["observation"].numpy()):
-        raise CheckpointError("the environment does not come back to the saved episode from its "
-                              "random streams; this checkpoint cannot resume it (delete it to "
-                              "start the job afresh)")
-    r.observation, r.resume_streams = observation, runner["env_streams"]
+    r.observation = reset_as_saved(r.env, runner["env_streams"], t["observation"])
+    r.resume_streams = runner["env_streams"]

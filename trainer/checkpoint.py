@@ -146,6 +146,18 @@ def restore_random_streams(obj: Any, streams: dict[str, Any]) -> None:
         _set_stream_state(stream, streams[path], path)
 
 
+def reset_as_saved(env: Any, streams: dict[str, Any], saved_observation: torch.Tensor) -> np.ndarray:
+    """Put ``streams`` back into ``env`` and do the reset that began the saved episode again; its
+    observation, which must be the saved one (else a :class:`CheckpointError`)."""
+    restore_random_streams(env, streams)
+    observation = np.array(env.reset(), dtype=np.float32)
+    if not np.array_equal(observation, saved_observation.numpy()):
+        raise CheckpointError("the environment does not come back to the saved episode from its "
+                              "random streams; this checkpoint cannot resume it (delete it to "
+                              "start the job afresh)")
+    return observation
+
+
 _STREAMS = (np.random.Generator, np.random.RandomState, random.Random, torch.Generator)
 _LEAVES = (str, bytes, int, float, complex, bool, type(None), np.ndarray, np.generic, torch.Tensor,
            types.ModuleType, type, types.BuiltinFunctionType, types.BuiltinMethodType)

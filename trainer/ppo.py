@@ -36,12 +36,12 @@ from torch import nn
 from policy_store.networks import NetworkSpec, build_module, parse_spec
 from trainer.checkpoint import (
     Checkpoint,
-    CheckpointError,
     Saved,
     generator_tensor,
     history_from_json,
     history_to_json,
     random_streams,
+    reset_as_saved,
     restore_random_streams,
 )
 from trainer.config import check_ints, from_table
@@ -332,13 +332,7 @@ class _Runner:
         """Continue from :meth:`state`: the env's streams go back to where they were before the
         reset of the saved episode, and the reset is done again (it must give the saved
         observation)."""
-        restore_random_streams(self.env, state["env_streams"])
-        observation = np.array(self.env.reset(), dtype=np.float32)
-        if not np.array_equal(observation, tensors["observation"].numpy()):
-            raise CheckpointError("the environment does not come back to the saved episode from its "
-                                  "random streams; this checkpoint cannot resume it (delete it to "
-                                  "start the job afresh)")
-        self.observation = observation
+        self.observation = reset_as_saved(self.env, state["env_streams"], tensors["observation"])
         self.log = EpisodeLog(list(state["log"]["returns"]), list(state["log"]["lengths"]),
                               list(state["log"]["completed"]))
         self.env_steps = int(state["env_steps"])
