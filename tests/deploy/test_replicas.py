@@ -558,7 +558,10 @@ def test_postgres_outage_degrades_and_recovers_by_itself(deployment: Deployment)
             assert body["status"].startswith("degraded")
         else:
             assert response.headers["content-type"] == "application/problem+json"
-            assert body["title"] == "Unavailable" and "database" in body["detail"], body
+            assert body["title"] == "Unavailable", body
+            # an incident id for the operators, not the database's address (#25: no internals)
+            assert "the policy store is unavailable" in body["detail"] and "incident" in body["detail"]
+            assert "127.0.0.1" not in body["detail"] and "5432" not in body["detail"], body
     # Nothing lost: the store holds what it held, plus the one move made after recovery.
     after = _snapshot(dep)
     assert [v[:2] for v in after["versions"]] == [v[:2] for v in before["versions"]]
