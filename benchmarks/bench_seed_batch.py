@@ -28,7 +28,7 @@ import sys
 import time
 from typing import Any
 
-from benchmarks.common import write_result
+from benchmarks.common import clocked, write_result
 from policy_store.networks import paper_spec
 from trainer.ppo import PPOConfig, train
 from trainer.views import task_view
@@ -71,21 +71,6 @@ def _views(case: dict[str, Any], count: int, clock: list[float]) -> tuple[list[A
     return views, spec
 
 
-def _timed(module: Any, name: str, clock: list[float]) -> Any:
-    """Patch ``module.name`` to add its wall time to ``clock``; returns the original."""
-    original = getattr(module, name)
-
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        t = time.perf_counter()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            clock[0] += time.perf_counter() - t
-
-    setattr(module, name, wrapper)
-    return original
-
-
 def _phases(total: float, env: float, rollout: float, update: float) -> dict[str, float]:
     return {"env_step_share": round(env / total, 3), "rollout_other_share": round((rollout - env) / total, 3),
             "update_share": round(update / total, 3)}
@@ -94,16 +79,12 @@ def _phases(total: float, env: float, rollout: float, update: float) -> dict[str
 def _batched(case: dict[str, Any], seeds: tuple[int, ...]) -> dict[str, Any]:
     import trainer.batched as batched
 
-    env_clock, rollout_clock, update_clock = [0.0], [0.0], [0.0]
+    env_clock = [0.0]
     views, spec = _views(case, len(seeds), env_clock)
-    collect = _timed(batched, "_collect", rollout_clock)
-    update = _timed(batched, "_update", update_clock)
-    try:
+    with clocked(batched, "_collect") as rollout_clock, clocked(batched, "_update") as update_clock:
         t = time.perf_counter()
         results = batched.train_batched(views, spec, PPOConfig(), episodes=case["episodes"], seeds=seeds)
         wall = time.perf_counter() - t
-    finally:
-        batched._collect, batched._update = collect, update
     steps = sum(r.env_steps for r, _ in results)
     return {"k": len(seeds), "env_steps": steps, "wall_s": round(wall, 2), "steps_per_s": round(steps / wall),
             **_phases(wall, env_clock[0], rollout_clock[0], update_clock[0]),
@@ -113,10 +94,9 @@ def _batched(case: dict[str, Any], seeds: tuple[int, ...]) -> dict[str, Any]:
 def _unbatched(case: dict[str, Any], seeds: tuple[int, ...]) -> dict[str, Any]:
     import trainer.ppo as ppo
 
-    env_clock, update_clock = [0.0], [0.0]
-    update = _timed(ppo, "update", update_clock)
+    env_clock = [0.0]
     steps, wall, returns = 0, 0.0, []
-    try:
+    with clocked(ppo, "update") as update_clock:
         for seed in seeds:
             views, spec = _views(case, 1, env_clock)
             t = time.perf_counter()
@@ -124,8 +104,6 @@ def _unbatched(case: dict[str, Any], seeds: tuple[int, ...]) -> dict[str, Any]:
             wall += time.perf_counter() - t
             steps += result.env_steps
             returns.append(round(result.summary()["final_mean_return"], 3))
-    finally:
-        ppo.update = update
     rollout = wall - update_clock[0]
     return {"k": 1, "env_steps": steps, "wall_s": round(wall, 2), "steps_per_s": round(steps / wall),
             **_phases(wall, env_clock[0], rollout, update_clock[0]), "final_returns": returns}

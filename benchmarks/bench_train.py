@@ -35,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import write_result
+import trainer.ppo as ppo
+from benchmarks.common import clocked, write_result
 from policy_store.networks import paper_spec, parse_spec
 from trainer.fast import FastNetwork, sample_action
 from trainer.ppo import PPOConfig, train
@@ -155,10 +156,10 @@ def _compare(env_name: str, goal: str, options: dict[str, Any], episodes: int, c
     for seed in seeds:
         view, _ = task_view(env_name, goal, options)
         spec = paper_spec("task", view.observation_shape, action_count=view.action_count, conv=conv)
-        update_time = _time_updates()
-        result = train(view, spec, config, episodes=episodes, seed=seed)
+        with clocked(ppo, "update") as update_time:
+            result = train(view, spec, config, episodes=episodes, seed=seed)
         ours_sps = result.env_steps / result.wall_time_s
-        update_share = update_time.pop() / result.wall_time_s
+        update_share = update_time[0] / result.wall_time_s
         sb3_sps, model = _run_sb3(env_name, goal, options, config, result.env_steps, seed, conv)
         row: dict[str, Any] = {"seed": seed, "env_steps": result.env_steps,
                                "sb3_env_steps": model.num_timesteps,
@@ -191,25 +192,6 @@ def _compare(env_name: str, goal: str, options: dict[str, Any], episodes: int, c
         out["return_difference_se"] = round(se, 3)
         out["return_at_least_sb3_within_noise"] = bool(diff >= -2 * se)
     return out
-
-
-def _time_updates() -> list[float]:
-    """Patch ``trainer.ppo.update`` to add up its wall time; the list's one item is the total."""
-    import trainer.ppo as ppo
-
-    original = getattr(ppo.update, "__wrapped__", ppo.update)
-    total = [0.0]
-
-    def timed(*args: Any, **kwargs: Any) -> Any:
-        start = time.perf_counter()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            total[0] += time.perf_counter() - start
-
-    timed.__wrapped__ = original  # type: ignore[attr-defined]
-    ppo.update = timed
-    return total
 
 
 def main() -> None:

@@ -8,7 +8,8 @@ import platform
 import statistics
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -100,3 +101,24 @@ def time_each(fn: Callable[[], Any], repeat: int, warmup: int = 3) -> list[float
         fn()
         out.append(time.perf_counter() - t0)
     return out
+
+
+@contextmanager
+def clocked(module: Any, name: str) -> Iterator[list[float]]:
+    """Time every call of ``module.name`` while the block runs: the yielded list's one item is their
+    summed wall time. The function is put back afterwards."""
+    original = getattr(module, name)
+    total = [0.0]
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            total[0] += time.perf_counter() - start
+
+    setattr(module, name, timed)
+    try:
+        yield total
+    finally:
+        setattr(module, name, original)

@@ -36,15 +36,21 @@ class Authenticator:
                  outage_s: float = 600.0) -> None:
         self.store, self.require_infer, self.cache_s, self.outage_s = store, require_infer, cache_s, outage_s
         self._cache: dict[str, tuple[Token, float, float]] = {}  # key → (token, fresh until, checked at)
-        self.served_in_outage = 0
-        """Checks answered from the cache because the store was unreachable."""
+
+    @staticmethod
+    def _secret(header: str | None) -> tuple[str, str] | None:
+        """(secret, cache key) of a ``Bearer`` header value; None for anything else."""
+        scheme, _, secret = (header or "").partition(" ")
+        secret = secret.strip()
+        if scheme.lower() != "bearer" or not secret:
+            return None
+        return secret, hashlib.sha256(secret.encode()).hexdigest()
 
     def _token(self, header: str, cached: bool) -> Token:
-        scheme, _, secret = header.partition(" ")
-        if scheme.lower() != "bearer" or not secret.strip():
+        parsed = self._secret(header)
+        if parsed is None:
             raise UnauthorizedError(BAD_TOKEN)
-        secret = secret.strip()
-        key = hashlib.sha256(secret.encode()).hexdigest()
+        secret, key = parsed
         hit = self._cache.get(key) if cached else None
         now = time.monotonic()
         if hit is not None and hit[1] > now:
@@ -53,7 +59,6 @@ class Authenticator:
             token = self.store.authenticate(secret)
         except StoreUnavailableError as exc:
             if hit is not None and now - hit[2] <= self.outage_s:  # known: keeps working
-                self.served_in_outage += 1
                 return hit[0]
             raise from_store_error(exc) from None  # never seen (or too long ago): 503, retry
         except StoreError as exc:
@@ -72,12 +77,12 @@ class Authenticator:
         a malformed header, or a token checked within the last ``cache_s``."""
         if scope == "infer" and not self.require_infer:
             return True
-        scheme, _, secret = (header or "").partition(" ")
-        if scheme.lower() != "bearer" or not secret.strip():
+        parsed = self._secret(header)
+        if parsed is None:
             return True
         if scope != "infer":  # registry routes always ask the store
             return False
-        hit = self._cache.get(hashlib.sha256(secret.strip().encode()).hexdigest())
+        hit = self._cache.get(parsed[1])
         return hit is not None and hit[1] > time.monotonic()
 
     def check(self, header: str | None, scope: str) -> Token | None:

@@ -5,13 +5,14 @@ before: no thread hop (:meth:`Engine.act_cached`). A step that must ask the stor
 request, a policy not loaded yet — runs on a small pool of its own, and waits at most
 ``COEXIST_STORE_WAIT_S``: a database that hangs then costs that request a 503, not the whole
 server. The thread keeps waiting for the database and fills the cache if it answers; the pool is
-small, so a hung database holds a few threads, never the loop. Token checks that need the store
-go the same way.
+small and one per engine (REST and gRPC share it), so a hung database holds a few threads, never
+the loop. Token checks that need the store go the same way.
 """
 
 from __future__ import annotations
 
 import asyncio
+import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
@@ -22,13 +23,19 @@ from service.schema import ActRequest, ActResponse
 
 T = TypeVar("T")
 
+STORE_THREADS = 4
+_POOLS: weakref.WeakKeyDictionary[Engine, ThreadPoolExecutor] = weakref.WeakKeyDictionary()
+
 
 class StoreCalls:
-    """Where the adapters run what needs the store."""
+    """Where an adapter runs what needs the store: its engine's pool, its own time limit."""
 
-    def __init__(self, engine: Engine, wait_s: float, threads: int = 4) -> None:
+    def __init__(self, engine: Engine, wait_s: float) -> None:
         self.engine, self.wait_s = engine, wait_s
-        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="coexist-store")
+        pool = _POOLS.get(engine)
+        if pool is None:
+            pool = _POOLS[engine] = ThreadPoolExecutor(STORE_THREADS, thread_name_prefix="coexist-store")
+        self._pool = pool
 
     async def act(self, request: ActRequest) -> ActResponse:
         """The step's answer; on the loop when nothing needs the store."""
@@ -45,7 +52,3 @@ class StoreCalls:
         except TimeoutError:
             raise UnavailableError(f"the policy store did not answer within {self.wait_s:g} s; "
                                    "retry") from None
-
-    def close(self) -> None:
-        """Stop taking work; threads still waiting on a hung database are left to it."""
-        self._pool.shutdown(wait=False, cancel_futures=True)

@@ -661,14 +661,12 @@ def _save_seed(r: _Seed, i: int, save: Checkpoint, nets: StackedNetworks, adam: 
     again once its finished state is saved."""
     if r.saved_done or (not r.done and r.resume_streams is None):
         return
-    log = r.log
     state: dict[str, Any] = {
         "seed": r.seed, "attempt": r.attempt, "attempts": r.attempts, "done": r.done,
         "abandoned": r.abandoned, "fresh_attempt": r.fresh_attempt,
         "history": history_to_json(r.history), "resumed": r.resumed,
         "wall_time_s": time.perf_counter() - r.started,
-        "runner": {"log": {"returns": log.returns, "lengths": log.lengths, "completed": log.completed},
-                   "env_steps": r.env_steps, "rng": dict(r.rng.bit_generator.state),
+        "runner": {"log": r.log.to_json(), "env_steps": r.env_steps, "rng": dict(r.rng.bit_generator.state),
                    "env_streams": r.resume_streams},
     }
     tensors = {"params": nets.flat[i].detach().cpu(), "generator": generator_tensor(r.generator),
@@ -702,8 +700,7 @@ def _resume_seed(r: _Seed, i: int, saved: Saved, nets: StackedNetworks, adam: St
         adam.optimizer.state[adam.rows[i]] = moments
     r.generator.set_state(t["generator"])
     runner = state["runner"]
-    r.log = EpisodeLog(list(runner["log"]["returns"]), list(runner["log"]["lengths"]),
-                       list(runner["log"]["completed"]))
+    r.log = EpisodeLog.from_json(runner["log"])
     r.history = history_from_json(state["history"])
     r.env_steps = int(runner["env_steps"])
     r.rng.bit_generator.state = runner["rng"]

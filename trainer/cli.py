@@ -132,7 +132,7 @@ def train_plan(
         "reachable from every worker."),
     only: list[str] | None = typer.Option(
         None, "--only", help="Run just the jobs whose ids match this glob (repeatable), e.g. "
-        "'task/bread_*': a long plan split over sessions or machines. Their inputs must be in the "
+        "'task/bread_*': a long plan split over several runs or machines. Their inputs must be in the "
         "store or selected too."),
     dry_run: bool = typer.Option(
         False, "--dry-run", help="Only say which jobs are in the store, which would run and which "

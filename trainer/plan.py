@@ -566,7 +566,7 @@ def run_plan(
     """Run every job of ``plan`` whose result is not in the store yet, inputs before their users.
 
     With ``only`` (globs on job ids, :func:`select_jobs`), just the matching jobs run: a long plan
-    split over machines or sessions. Their inputs must be in the store or selected too; a job
+    split over machines or several runs. Their inputs must be in the store or selected too; a job
     whose input is neither fails with that said, and nothing else is trained for it.
 
     With ``checkpoint_dir``, PPO jobs (task, interaction, joint) save their state there every

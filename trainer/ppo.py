@@ -303,6 +303,14 @@ class EpisodeLog:
     lengths: list[int] = field(default_factory=list)
     completed: list[bool] = field(default_factory=list)
 
+    def to_json(self) -> dict[str, list[Any]]:
+        """As a checkpoint keeps it (``trainer.checkpoint``)."""
+        return {"returns": self.returns, "lengths": self.lengths, "completed": self.completed}
+
+    @classmethod
+    def from_json(cls, saved: dict[str, list[Any]]) -> EpisodeLog:
+        return cls(list(saved["returns"]), list(saved["lengths"]), list(saved["completed"]))
+
 
 class _Runner:
     """The learner acting in its environment across rollouts (the episode in flight lives here)."""
@@ -322,10 +330,8 @@ class _Runner:
     def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         """What a checkpoint keeps of the runner between two updates (JSON, tensors)."""
         assert self.resume_streams is not None
-        log = self.log
-        return ({"log": {"returns": log.returns, "lengths": log.lengths, "completed": log.completed},
-                 "env_steps": self.env_steps, "rng": _jsonable_state(self.rng),
-                 "env_streams": self.resume_streams},
+        return ({"log": self.log.to_json(), "env_steps": self.env_steps,
+                 "rng": dict(self.rng.bit_generator.state), "env_streams": self.resume_streams},
                 {"observation": torch.from_numpy(self.observation)})
 
     def resume(self, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
@@ -333,8 +339,7 @@ class _Runner:
         reset of the saved episode, and the reset is done again (it must give the saved
         observation)."""
         self.observation = reset_as_saved(self.env, state["env_streams"], tensors["observation"])
-        self.log = EpisodeLog(list(state["log"]["returns"]), list(state["log"]["lengths"]),
-                              list(state["log"]["completed"]))
+        self.log = EpisodeLog.from_json(state["log"])
         self.env_steps = int(state["env_steps"])
         self.rng.bit_generator.state = state["rng"]
         self.resume_streams = state["env_streams"]
@@ -626,10 +631,6 @@ def _resume(saved: Saved, module: Any, optimizer: torch.optim.Optimizer, generat
                {"episode": len(runner.log.returns), "env_steps": runner.env_steps,
                 "saved_by": saved.state.get("writer", "")}]
     return history_from_json(saved.state["history"]), resumed
-
-
-def _jsonable_state(rng: np.random.Generator) -> dict[str, Any]:
-    return dict(rng.bit_generator.state)
 
 
 def train_with_restarts(

@@ -27,36 +27,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth import Authenticator
 from service.config import ServiceSettings
 from service.engine import Engine
-from service.errors import InvalidRequestError, PayloadTooLargeError, ServiceError
+from service.errors import InvalidRequestError, ServiceError
 from service.offloop import StoreCalls
 from service.rest.fastparse import parse_act, parse_batch
 from service.rest.limits import BodyLimit, require_json
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
+from service.rest.problems import PROBLEM, problem, service_problem
 from service.rest.registry import registry_router
 
-PROBLEM = "application/problem+json"
 LATENCY_BUCKETS = (0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0)
-
-
-def problem(status: int, title: str, detail: str, field: str | None = None) -> Response:
-    """An RFC 9457 problem+json response."""
-    body: dict[str, Any] = {
-        "type": f"urn:coexist:problem:{title.lower().replace(' ', '-')}",
-        "title": title,
-        "status": status,
-        "detail": detail,
-    }
-    if field is not None:
-        body["field"] = field
-    return Response(orjson.dumps(body), status_code=status, media_type=PROBLEM)
-
-
-def service_problem(exc: ServiceError) -> Response:
-    """The problem response for a service error (401s say how to authenticate)."""
-    response = problem(exc.status, exc.title, exc.message, exc.field)
-    if exc.status == 401:
-        response.headers["www-authenticate"] = 'Bearer realm="coexist"'
-    return response
 
 
 def _field_of(loc: tuple[Any, ...]) -> str:
@@ -133,7 +112,6 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     app.state.engine = engine
     app.state.draining = False
     calls = StoreCalls(engine, settings.store_wait_s)
-    app.state.store_calls = calls
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes,
                        max_upload_bytes=settings.max_upload_bytes, body_read_s=settings.body_read_s)
     registry = CollectorRegistry()
@@ -149,19 +127,6 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
         code: {"model": Problem, "content": {PROBLEM: {}}}
         for code in (400, 401, 403, 404, 408, 409, 413, 415, 422, 503)
     }
-
-    async def read_body(request: Request) -> bytes:
-        declared = request.headers.get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > settings.max_body_bytes:
-            raise PayloadTooLargeError(
-                f"the body has {declared} bytes; the limit is {settings.max_body_bytes}")
-        chunks, size = [], 0
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > settings.max_body_bytes:
-                raise PayloadTooLargeError(f"the body is over the limit of {settings.max_body_bytes} bytes")
-            chunks.append(chunk)
-        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
     def timed(route: str, handler: Callable[[Request], Awaitable[Response]]
               ) -> Callable[[Request], Awaitable[Response]]:
@@ -201,7 +166,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     async def _act(request: Request) -> Response:
         await authorize(request)
         require_json(request)
-        body = await read_body(request)
+        body = await request.body()  # its size and its time are BodyLimit's (service.rest.limits)
         # orjson straight to numpy when the body is plainly valid; pydantic for the rest (its
         # errors), as before.
         req = parse_act(body) or ActRequestIn.model_validate_json(body).to_request()
@@ -211,7 +176,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
     async def _act_batch(request: Request) -> Response:
         await authorize(request)
         require_json(request)
-        body = await read_body(request)
+        body = await request.body()
         reqs = parse_batch(body)
         if reqs is None:
             reqs = [r.to_request() for r in ActBatchIn.model_validate_json(body).requests]

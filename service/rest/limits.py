@@ -19,10 +19,10 @@ import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-import orjson
 from starlette.requests import ClientDisconnect, Request
 
 from service.errors import PayloadTooLargeError, RequestTimeoutError, ServiceError, UnsupportedMediaTypeError
+from service.rest.problems import service_problem
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -57,7 +57,7 @@ class BodyLimit:
         declared = dict(scope.get("headers") or []).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
             detail = f"the body has {int(declared)} bytes; the limit is {limit}"
-            await _problem(send, PayloadTooLargeError(detail))
+            await _problem(scope, receive, send, PayloadTooLargeError(detail))
             return
         seen, started, deadline = 0, False, time.monotonic() + self.body_read_s
 
@@ -84,19 +84,17 @@ class BodyLimit:
         except _Refused as refused:
             if started:  # the route already answered part of it: nothing more can be said
                 raise
-            await _problem(send, refused.error)
+            await _problem(scope, receive, send, refused.error)
         except ClientDisconnect:
             log.debug("%s %s: the client went away before its body was read", scope["method"],
                       scope["path"])
 
 
-async def _problem(send: Send, error: ServiceError) -> None:
-    body = orjson.dumps({"type": f"urn:coexist:problem:{error.title.lower().replace(' ', '-')}",
-                         "title": error.title, "status": error.status, "detail": error.message})
-    await send({"type": "http.response.start", "status": error.status,
-                "headers": [(b"content-type", b"application/problem+json"),
-                            (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
-    await send({"type": "http.response.body", "body": body})
+async def _problem(scope: Scope, receive: Receive, send: Send, error: ServiceError) -> None:
+    """The routes' problem response; the connection closes (what is left of the body is unread)."""
+    response = service_problem(error)
+    response.headers["connection"] = "close"
+    await response(scope, receive, send)
 
 
 def require_json(request: Request) -> None:

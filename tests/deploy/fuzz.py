@@ -40,7 +40,7 @@ def _prepare_store(root: Path) -> tuple[str, str, str]:
     """A migrated toy store; returns (database URL, artifact root, admin token)."""
     sys.path.insert(0, str(REPO))
     from policy_store.store import PolicyStore
-    from tests.service.conftest import populate
+    from tests.service.helpers import populate
 
     url, artifacts = f"sqlite:///{root / 'fuzz.sqlite'}", str(root / "artifacts")
     store = PolicyStore.open(url, artifacts, check_schema=False)

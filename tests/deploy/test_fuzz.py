@@ -48,7 +48,7 @@ def test_a_405_says_which_methods_are_allowed(tmp_path: Path) -> None:
     from policy_store.store import PolicyStore
     from service.engine import Engine
     from service.rest import create_app
-    from tests.service.conftest import populate
+    from tests.service.helpers import populate
 
     store = PolicyStore.open(f"sqlite:///{tmp_path / 's.sqlite'}", str(tmp_path / "art"), check_schema=False)
     try:

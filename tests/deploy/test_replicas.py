@@ -39,7 +39,7 @@ from policy_store.store import PolicyStore
 from tests.conftest import POSTGRES_URL
 from tests.deploy.cluster import REPO, Replica, RoundRobin
 from tests.policy_store.helpers import toy_spec, toy_weights
-from tests.service.conftest import populate
+from tests.service.helpers import populate
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
 

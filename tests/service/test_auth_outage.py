@@ -25,7 +25,7 @@ from policy_store.store import PolicyStore
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.rest import create_app
-from tests.service.conftest import populate
+from tests.service.helpers import populate
 
 OBS = 18
 

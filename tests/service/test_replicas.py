@@ -11,7 +11,7 @@ from policy_store.store import PolicyStore
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.schema import ActRequest
-from tests.service.conftest import populate
+from tests.service.helpers import populate
 
 
 def test_replicas_on_one_store_follow_a_move_within_two_seconds(database_url: str, tmp_path: Path) -> None:

@@ -163,7 +163,7 @@ def test_values_no_database_holds_are_422_on_every_backend_and_readiness_holds(
 ) -> None:
     from policy_store.store import PolicyStore
     from service.config import ServiceSettings
-    from tests.service.conftest import populate
+    from tests.service.helpers import populate
 
     store = PolicyStore.open(database_url, str(tmp_path / "art"), check_schema=False)
     store.upgrade()

@@ -17,7 +17,7 @@ from policy_store.store import PolicyStore
 from service.client import GrpcClient, RestClient, ServiceCallError
 from service.process import free_port, spawn_serve, wait_ready
 from service.schema import ActRequest, OtherAgent
-from tests.service.conftest import populate
+from tests.service.helpers import populate
 
 
 def _obs(seed: int) -> list[float]:
