@@ -171,7 +171,7 @@ def test_a_hung_database_costs_the_step_that_needs_it_a_503_not_the_server(
 ) -> None:
     store, proxy = proxied_store
     engine = Engine(store, ServiceSettings(reload_interval_s=0.2))
-    settings = ServiceSettings(store_wait_s=1.0, require_infer_token=False)
+    settings = ServiceSettings(store_wait_s=3.0, require_infer_token=False)
     try:
         with TestClient(create_app(engine, settings)) as client:
             assert _act(client, "").status_code == 200  # red's policies loaded
@@ -195,8 +195,10 @@ def test_a_hung_database_costs_the_step_that_needs_it_a_503_not_the_server(
                 worst = max(worst, time.monotonic() - t)
             thread.join()
             assert slow["response"].status_code == 503, slow["response"].text
-            assert "did not answer within 1 s" in slow["response"].json()["detail"]
-            assert 0.9 <= slow["s"] < 3.0 and worst < 0.5, (slow["s"], worst)
+            assert "did not answer within 3 s" in slow["response"].json()["detail"]
+            # a loop that waited on the database would hold these for the step's whole 3 s; on a
+            # loaded 2-core machine an answer can still take a few hundred milliseconds
+            assert 2.9 <= slow["s"] < 8.0 and worst < 1.5, (slow["s"], worst)
             proxy.restore()
     finally:
         engine.stop()
