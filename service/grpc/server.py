@@ -14,6 +14,7 @@ so that the loop (shared with REST under ``coexist serve``) keeps answering mean
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import logging
 import struct
@@ -229,6 +230,9 @@ class InferenceServicer:
                  ) -> None:
         self.engine, self._executor, self.auth = engine, executor, auth
         self._calls = StoreCalls(engine, engine.settings.store_wait_s)  # store I/O off the loop
+        # Set just before the drain's grace ends: streams still open then end with UNAVAILABLE
+        # between two steps, rather than be cancelled by grpc (which logs a traceback for each).
+        self.closing = asyncio.Event()
 
     async def _authorize(self, context: grpc.aio.ServicerContext) -> None:
         """The infer scope, when the service requires a token for it (as REST's /v1/act)."""
@@ -267,10 +271,17 @@ class InferenceServicer:
     async def ActStream(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
         """One episode: read a step, answer it, until the caller closes its side."""
         await self._authorize(context)
+        closing = asyncio.ensure_future(self.closing.wait())
+        try:
+            await self._episode(context, closing)
+        finally:
+            closing.cancel()
+
+    async def _episode(self, context: grpc.aio.ServicerContext, closing: asyncio.Future[Any]) -> None:
         episode: _Episode | None = None
         step = 0
         while True:
-            msg = await context.read()
+            msg = await _next_step(context, closing)
             if msg is grpc.aio.EOF:
                 return
             if isinstance(msg, _Malformed):
@@ -287,6 +298,20 @@ class InferenceServicer:
             step += 1
 
 
+async def _next_step(context: grpc.aio.ServicerContext, closing: asyncio.Future[Any]) -> Any:
+    """The caller's next step, or an UNAVAILABLE end of the stream if the server closes first."""
+    read = asyncio.ensure_future(context.read())
+    await asyncio.wait({read, closing}, return_when=asyncio.FIRST_COMPLETED)
+    if read.done():
+        return read.result()
+    read.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await read
+    log.debug("ActStream ended by the server's shutdown")
+    await context.abort(grpc.StatusCode.UNAVAILABLE,
+                        "the server is shutting down: open a new stream (to another replica)")
+
+
 def _act_batch(engine: Engine, msg: Any) -> Any:
     responses = engine.act_batch([decode_request(r) for r in msg.requests])
     return pb.ActBatchResponse(responses=[encode_response(r) for r in responses])
@@ -300,6 +325,7 @@ class _ServerParts:
     health: HealthServicer
     executor: ThreadPoolExecutor
     port: int
+    inference: InferenceServicer
 
 
 _PARTS: weakref.WeakKeyDictionary[grpc.aio.Server, _ServerParts] = weakref.WeakKeyDictionary()
@@ -331,7 +357,8 @@ async def create_server(engine: Engine, host: str, port: int, *, max_message_byt
     """
     server = grpc.aio.server(options=[("grpc.max_receive_message_length", max_message_bytes)])
     executor = ThreadPoolExecutor(_BATCH_THREADS, thread_name_prefix="coexist-grpc")
-    handlers = _handlers(InferenceServicer(engine, executor, auth))
+    inference = InferenceServicer(engine, executor, auth)
+    handlers = _handlers(inference)
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     server.add_registered_method_handlers(SERVICE_NAME, handlers)
     services = [SERVICE_NAME]
@@ -353,7 +380,7 @@ async def create_server(engine: Engine, host: str, port: int, *, max_message_byt
     bound = server.add_insecure_port(address)
     if bound == 0:
         raise OSError(f"could not bind gRPC to {address}")
-    _PARTS[server] = _ServerParts(health, executor, bound)
+    _PARTS[server] = _ServerParts(health, executor, bound, inference)
     return server
 
 
@@ -369,8 +396,16 @@ async def start(server: grpc.aio.Server) -> None:
 
 
 async def stop(server: grpc.aio.Server, grace: float) -> None:
-    """Graceful stop: health NOT_SERVING first, then refuse new calls and let in-flight ones finish."""
+    """Graceful stop: health NOT_SERVING first, then refuse new calls and let in-flight ones finish.
+
+    Open ``ActStream`` episodes may go on stepping for most of ``grace``; those still open half a
+    second before it ends are closed between two steps with UNAVAILABLE ("open a new stream"),
+    so that grpc has nothing left to cancel."""
     parts = _PARTS[server]
     await parts.health.enter_graceful_shutdown()
-    await server.stop(grace)
+    closer = asyncio.get_running_loop().call_later(max(0.0, grace - 0.5), parts.inference.closing.set)
+    try:
+        await server.stop(grace)
+    finally:
+        closer.cancel()
     parts.executor.shutdown(wait=False)

@@ -130,3 +130,55 @@ def test_a_drain_delay_keeps_answering_while_readiness_says_503(tmp_path: Path) 
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_streams_open_at_shutdown_end_with_unavailable_and_no_traceback(tmp_path: Path) -> None:
+    """A stream may go on stepping while the server drains; one still open as the grace ends is
+    closed between two steps with UNAVAILABLE, and the log holds no ERROR and no traceback."""
+    url, root = f"sqlite:///{tmp_path / 'g.sqlite'}", str(tmp_path / "art")
+    store = PolicyStore.open(url, root, check_schema=False)
+    store.upgrade()
+    populate(store)
+    store.close()
+    port, grpc_port = free_port(), free_port()
+    log = tmp_path / "serve.log"
+    with log.open("wb") as out:
+        proc = spawn_serve(port, grpc_port, env={"COEXIST_DATABASE_URL": url,
+                                                 "COEXIST_ARTIFACT_ROOT": root},
+                           extra=["--grace", "2"], stdout=out, stderr=subprocess.STDOUT)
+    try:
+        wait_ready(f"http://127.0.0.1:{port}", proc)
+        stepping: list[float] = []
+        errors: list[BaseException] = []
+        signalled = threading.Event()
+
+        def episode() -> None:
+            with GrpcClient(f"127.0.0.1:{grpc_port}", timeout=30) as client:
+                try:
+                    with client.stream("toy", "red", sample=False) as ep:
+                        deadline = time.monotonic() + 20  # bounded: the server ends it long before
+                        while time.monotonic() < deadline:
+                            ep.step(_obs(len(stepping)))
+                            if signalled.is_set():
+                                stepping.append(time.monotonic())
+                            time.sleep(0.05)
+                except Exception as exc:  # the stream's end, as the client sees it
+                    errors.append(exc)
+
+        thread = threading.Thread(target=episode)
+        thread.start()
+        time.sleep(0.5)
+        signalled.set()
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        thread.join(timeout=30)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert len(errors) == 1 and "shutting down" in str(errors[0]), errors
+    assert "UNAVAILABLE" in str(errors[0])
+    # it kept stepping through the drain: steps answered at least a second into the 2 s grace
+    assert stepping and stepping[-1] - sent > 1.0, (len(stepping), stepping[-1:] and stepping[-1] - sent)
+    text = log.read_text()
+    assert "Traceback" not in text and "ERROR" not in text, text
