@@ -25,13 +25,14 @@ def _register(store: PolicyStore, env: str, kind: str, goal: str, shapes: dict[s
     store.register(env, kind, goal, weights, spec, actor="bench", aliases=["production"])
 
 
-def build_store(root: Path, env_name: str, interaction_goals: tuple[str, ...] | None = None
-                ) -> PolicyStore:
-    """A migrated SQLite store with task, interaction and GI policies for ``env_name``."""
+def build_store(root: Path, env_name: str, interaction_goals: tuple[str, ...] | None = None,
+                url: str | None = None) -> PolicyStore:
+    """A migrated store (SQLite under ``root`` unless ``url`` names a database) with task,
+    interaction and GI policies for ``env_name``; artifacts under ``root``."""
     from trainer import envs
 
     spec = envs.make(env_name).spec().as_dict()
-    store = PolicyStore.open(f"sqlite:///{root / 'bench.sqlite'}", str(root / "artifacts"),
+    store = PolicyStore.open(url or f"sqlite:///{root / 'bench.sqlite'}", str(root / "artifacts"),
                              check_schema=False)
     store.upgrade()
     store.register_environment(spec["name"], spec["observation_shapes"], spec["action_count"],

@@ -6,17 +6,25 @@ hashes; the per-step path caches a positive check for ``token_cache_s`` (1 s) so
 query per step — registry routes always ask the store, so a revocation takes effect at once there
 and within that second on the per-step path.
 
-**During a store outage** the per-step path keeps accepting a token it checked within the last
-``token_outage_s`` (600 s): inference goes on from loaded policies, and a robot is not stopped by
-a database restart. A token never checked before cannot be verified then, and gets 503 (retry),
-never a 401 (it may be valid). Once the store answers again, every cached token is asked again
-at its next use after ``token_cache_s``, so a revocation made during the outage takes effect
-within that second of the store's return.
+Once a cached check is older than ``token_cache_s``, the next step with that token is answered
+from the cache while one background thread asks the store again (stale while revalidate): the
+per-step path never waits on the database for a token it knows, so a store that is down or
+hangs costs no step. When the store says the token is revoked, the next step gets 401.
+
+**During a store outage** (down or hung) the per-step path keeps accepting a token it checked
+within the last ``token_outage_s`` (600 s): inference goes on from loaded policies, and a robot is
+not stopped by a database restart. A token never checked before cannot be verified then, and gets
+503 (retry), never a 401 (it may be valid). Once the store answers again, every cached token is
+asked again at its next use, so a revocation made during the outage takes effect within
+``token_cache_s`` of the store's return.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
+import queue
+import threading
 import time
 
 from fastapi import Request
@@ -27,6 +35,7 @@ from policy_store.store import PolicyStore
 from service.errors import ForbiddenError, UnauthorizedError, from_store_error
 
 BAD_TOKEN = "a valid bearer token is required"
+log = logging.getLogger(__name__)
 
 
 class Authenticator:
@@ -36,6 +45,11 @@ class Authenticator:
                  outage_s: float = 600.0) -> None:
         self.store, self.require_infer, self.cache_s, self.outage_s = store, require_infer, cache_s, outage_s
         self._cache: dict[str, tuple[Token, float, float]] = {}  # key → (token, fresh until, checked at)
+        # One thread asks the store again about stale tokens: a hung store holds it, nothing else.
+        self._stale: queue.SimpleQueue[tuple[str, str] | None] = queue.SimpleQueue()
+        self._refresher: threading.Thread | None = None
+        self._refreshing: set[str] = set()
+        self._lock = threading.Lock()
 
     @staticmethod
     def _secret(header: str | None) -> tuple[str, str] | None:
@@ -55,10 +69,19 @@ class Authenticator:
         now = time.monotonic()
         if hit is not None and hit[1] > now:
             return hit[0]
+        if hit is not None and now - hit[2] <= self.outage_s:  # known, stale: ask again, not wait
+            self._refresh_later(secret, key)
+            return hit[0]
+        return self._ask_store(secret, key, hit, cached)
+
+    def _ask_store(self, secret: str, key: str, hit: tuple[Token, float, float] | None,
+                   cached: bool) -> Token:
+        now = time.monotonic()
         try:
             token = self.store.authenticate(secret)
         except StoreUnavailableError as exc:
             if hit is not None and now - hit[2] <= self.outage_s:  # known: keeps working
+                self._cache[key] = (hit[0], now + self.cache_s, hit[2])  # asked again in cache_s
                 return hit[0]
             raise from_store_error(exc) from None  # never seen (or too long ago): 503, retry
         except StoreError as exc:
@@ -72,9 +95,39 @@ class Authenticator:
             self._cache[key] = (token, now + self.cache_s, now)
         return token
 
+    def _refresh_later(self, secret: str, key: str) -> None:
+        """Ask the store about a stale token on the refresh thread, once at a time per token."""
+        with self._lock:
+            if key in self._refreshing:
+                return
+            self._refreshing.add(key)
+            if self._refresher is None:  # a daemon: one blocked on a hung store never holds exit
+                self._refresher = threading.Thread(target=self._refresh_loop, daemon=True,
+                                                   name="coexist-token-refresh")
+                self._refresher.start()
+        self._stale.put((secret, key))
+
+    def _refresh_loop(self) -> None:
+        while (item := self._stale.get()) is not None:
+            secret, key = item
+            try:
+                self._ask_store(secret, key, self._cache.get(key), cached=True)
+            except UnauthorizedError:
+                log.info("a cached infer token is no longer valid; its next step gets 401")
+            except Exception as exc:  # the store away: the entry stays, to be asked again
+                log.debug("token refresh failed: %s", exc)
+            finally:
+                with self._lock:
+                    self._refreshing.discard(key)
+
+    def close(self) -> None:
+        """Let the refresh thread end (not waited for: it may be blocked on a hung store)."""
+        self._stale.put(None)
+
     def answers_without_store(self, header: str | None, scope: str) -> bool:
         """Whether :meth:`check` can answer from what it holds (no query): an open infer scope,
-        a malformed header, or a token checked within the last ``cache_s``."""
+        a malformed header, or a token checked within ``token_outage_s`` (once older than
+        ``cache_s``, it is asked again in the background)."""
         if scope == "infer" and not self.require_infer:
             return True
         parsed = self._secret(header)
@@ -83,7 +136,7 @@ class Authenticator:
         if scope != "infer":  # registry routes always ask the store
             return False
         hit = self._cache.get(parsed[1])
-        return hit is not None and hit[1] > time.monotonic()
+        return hit is not None and time.monotonic() - hit[2] <= self.outage_s
 
     def check(self, header: str | None, scope: str) -> Token | None:
         """The token of an ``Authorization`` header value if it grants ``scope``.

@@ -98,5 +98,6 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
     await rest_task
     waiter.cancel()
     engine.stop()
+    auth.close()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.remove_signal_handler(sig)

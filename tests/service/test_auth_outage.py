@@ -129,3 +129,46 @@ def test_a_hung_database_costs_the_step_that_needs_it_a_503_not_the_server(
             proxy.restore()
     finally:
         engine.stop()
+
+
+def test_known_tokens_keep_working_while_the_database_hangs(
+    proxied_store: tuple[PolicyStore, TcpProxy]
+) -> None:
+    """A token whose cached check is stale is answered from the cache and asked again in the
+    background: a store that hangs costs its steps nothing, and a revocation still lands."""
+    store, proxy = proxied_store
+    _, known = store.create_token(f"robot-{time.monotonic_ns()}", ["infer"], actor="op")
+    _, never_used = store.create_token(f"spare-{time.monotonic_ns()}", ["infer"], actor="op")
+    engine = Engine(store, ServiceSettings(reload_interval_s=0.2))
+    settings = ServiceSettings(token_cache_s=0.2, require_infer_token=True, store_wait_s=2.0)
+    try:
+        with TestClient(create_app(engine, settings)) as client:
+            assert _act(client, known).status_code == 200
+            proxy.hang()
+            statuses, worst = [], 0.0
+            deadline = time.monotonic() + 3.0  # fifteen times the token cache's 0.2 s
+            while time.monotonic() < deadline:
+                t = time.monotonic()
+                statuses.append(_act(client, known).status_code)
+                worst = max(worst, time.monotonic() - t)
+                time.sleep(0.02)
+            assert set(statuses) == {200}, statuses
+            assert worst < 1.0, worst  # none waited for the store (its wait is 2 s)
+            t = time.monotonic()
+            assert _act(client, never_used).status_code == 503  # cannot be checked: retry
+            assert time.monotonic() - t >= 1.9
+            proxy.restore()
+            name = next(t.name for t in store.list_tokens() if t.name.startswith("robot-"))
+            for _ in range(100):  # the pool's hung connections give up, new ones go through
+                try:
+                    store.revoke_token(name, actor="op")
+                    break
+                except Exception:
+                    time.sleep(0.1)
+            deadline = time.monotonic() + 20.0
+            while _act(client, known).status_code == 200:
+                assert time.monotonic() < deadline, "a revoked token still works 20 s after"
+                time.sleep(0.05)
+            assert _act(client, known).status_code == 401
+    finally:
+        engine.stop()
