@@ -1,7 +1,7 @@
 """Faults against a real `coexist serve` on loopback: what its users see while the database goes
 away or hangs, and while slow clients hold connections up to the cap.
 
-1. **Outage** — PostgreSQL behind a TCP proxy (tests/tcpproxy.py) that is cut for
+1. **Outage** — PostgreSQL behind a TCP proxy (tests/faults.py) that is cut for
    ``COEXIST_BENCH_OUTAGE_S`` (20) seconds, with infer tokens required. Four REST threads
    (`/v1/act`, keep-alive) and two gRPC threads (`Act`) step with one known token; a probe reads
    `/healthz` every 50 ms. Counted per phase (before, during, after): requests and failures
@@ -45,7 +45,7 @@ from sqlalchemy.engine import make_url
 
 from benchmarks.common import percentiles, write_result
 from service.process import free_port, spawn_serve, stop, wait_ready
-from tests.tcpproxy import TcpProxy
+from tests.faults import TcpProxy, slow_client
 
 ENV_NAME = "particle"  # 35 goals: the steps need a few, the rest are not loaded
 BEFORE_S, AFTER_S = 5.0, 8.0
@@ -228,31 +228,6 @@ def _fault_run(rest: int, grpc_port: int, token: str, fault: Callable[[], None],
 # -- slow clients up to the connection cap ------------------------------------------------------
 
 
-async def _slow_client(port: int, body_bytes: int, deadline_s: float) -> tuple[Any, float]:
-    """Headers, then one body byte every 0.5 s: (status or 'held', seconds to the answer)."""
-    start = time.monotonic()
-    try:
-        reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    except OSError as exc:
-        return f"connect: {exc.errno}", time.monotonic() - start
-    writer.write(f"POST /v1/act HTTP/1.1\r\nhost: 127.0.0.1\r\ncontent-type: application/json\r\n"
-                 f"content-length: {body_bytes}\r\n\r\n".encode())
-    status: Any = "held"
-    try:
-        while time.monotonic() - start < deadline_s:
-            with contextlib.suppress(TimeoutError):
-                line = await asyncio.wait_for(reader.readline(), 0.5)
-                status = int(line.split()[1]) if line.startswith(b"HTTP/") else "closed"
-                break
-            writer.write(b" ")
-            await writer.drain()
-    except (ConnectionError, IndexError, ValueError):
-        status = "reset"
-    finally:
-        writer.close()
-    return status, time.monotonic() - start
-
-
 def _open_files(pid: int) -> int:
     try:
         return len(os.listdir(f"/proc/{pid}/fd"))
@@ -282,10 +257,10 @@ def _slow_clients(tmp: Path, cap: int, body_read_s: float) -> dict[str, Any]:
 
         counter = threading.Thread(target=count_files)
 
-        async def flood() -> list[tuple[Any, float]]:
+        async def flood() -> list[tuple[int | str, float]]:
             tasks = []
             for i in range(cap + extra):
-                tasks.append(asyncio.create_task(_slow_client(rest, 100_000, body_read_s + 10)))
+                tasks.append(asyncio.create_task(slow_client(rest, "/v1/act", 100_000, body_read_s + 10)))
                 if i % 50 == 49:
                     await asyncio.sleep(0.05)  # about 2 s to open them all
             return list(await asyncio.gather(*tasks))
@@ -372,7 +347,7 @@ def main() -> None:
     write_result("faults", figures, case=f"{ENV_NAME}: 1 focal agent, 1 other with a known goal; greedy",
                  clients=f"{REST_THREADS} REST + {GRPC_THREADS} gRPC threads, one infer token; "
                  "/healthz every 50 ms on a new connection",
-                 database="PostgreSQL behind tests/tcpproxy.py (cut = connections dropped and refused; "
+                 database="PostgreSQL behind tests/faults.py (cut = connections dropped and refused; "
                  "hang = connections open, nothing forwarded)",
                  note="server, clients, proxy and PostgreSQL share the machine's 2 cores")
 

@@ -23,8 +23,8 @@ from policy_store.store import PolicyStore
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.rest import create_app
+from tests.faults import TcpProxy
 from tests.service.helpers import populate
-from tests.tcpproxy import TcpProxy
 
 OBS = 18
 

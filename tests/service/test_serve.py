@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import signal
 import subprocess
 import threading
@@ -182,3 +183,41 @@ def test_streams_open_at_shutdown_end_with_unavailable_and_no_traceback(tmp_path
     assert stepping and stepping[-1] - sent > 1.0, (len(stepping), stepping[-1:] and stepping[-1] - sent)
     text = log.read_text()
     assert "Traceback" not in text and "ERROR" not in text, text
+
+
+def test_slow_clients_are_shed_beyond_the_cap_and_timed_out_within_it(tmp_path: Path) -> None:
+    """The real uvicorn with a cap of 16 connections and a 1 s body timeout: 24 clients trickling
+    a body hold at most 16 connections; those beyond get 503 at once, those within 408 after the
+    timeout, and health answers again once they are gone (the ASGI-level tests cannot show this)."""
+    from tests.faults import slow_client
+
+    url, root = f"sqlite:///{tmp_path / 'c.sqlite'}", str(tmp_path / "art")
+    store = PolicyStore.open(url, root, check_schema=False)
+    store.upgrade()
+    populate(store)
+    store.close()
+    port = free_port()
+    proc = spawn_serve(port, env={"COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root,
+                                  "COEXIST_MAX_CONNECTIONS": "16", "COEXIST_BODY_READ_S": "1"})
+    try:
+        wait_ready(f"http://127.0.0.1:{port}", proc)
+
+        async def flood() -> list[tuple[int | str, float]]:
+            clients = []
+            for _ in range(24):  # one by one: the cap counts the connections open at each request
+                clients.append(asyncio.create_task(slow_client(port, "/v1/act", 10_000, 15.0)))
+                await asyncio.sleep(0.02)
+            return list(await asyncio.gather(*clients))
+
+        results = asyncio.run(flood())
+        assert httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=5).status_code == 200
+        assert proc.poll() is None
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+    statuses = [s for s, _ in results]
+    assert set(statuses) <= {408, 503}, statuses
+    assert 8 <= statuses.count(408) <= 16 and statuses.count(503) >= 8, statuses
+    assert all(0.9 <= t < 5 for s, t in results if s == 408), results  # the 1 s body timeout
+    assert all(t < 5 for s, t in results if s == 503), results  # shed at once, not held

@@ -1,9 +1,13 @@
-"""A TCP proxy on loopback that can cut or hang what it forwards: the fault injector of the
-outage tests (tests/service/test_auth_outage.py) and of the fault benchmark
-(benchmarks/bench_faults.py). Test support, not part of the product."""
+"""Fault injectors on loopback, for the outage tests (tests/service/test_auth_outage.py,
+tests/service/test_serve.py) and the fault benchmark (benchmarks/bench_faults.py); test support,
+not part of the product.
+
+- :class:`TcpProxy` forwards to a server (PostgreSQL) and can cut or hang what it forwards.
+- :func:`slow_client` sends a request's headers, then its body one byte every half second."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import socket
 import threading
@@ -80,3 +84,29 @@ class TcpProxy:
         self._closed.set()
         self.cut()
         self.listener.close()
+
+
+async def slow_client(port: int, path: str, body_bytes: int, give_up_s: float) -> tuple[int | str, float]:
+    """``POST path`` announcing ``body_bytes``, then one byte every 0.5 s until an answer (or
+    ``give_up_s``): (the answer's status, or 'held' / 'reset' / 'closed'; seconds until then)."""
+    start = time.monotonic()
+    try:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    except OSError as exc:
+        return f"connect: {exc.errno}", time.monotonic() - start
+    writer.write(f"POST {path} HTTP/1.1\r\nhost: 127.0.0.1\r\ncontent-type: application/json\r\n"
+                 f"content-length: {body_bytes}\r\n\r\n".encode())
+    status: int | str = "held"
+    try:
+        while time.monotonic() - start < give_up_s:
+            with contextlib.suppress(TimeoutError):
+                line = await asyncio.wait_for(reader.readline(), 0.5)
+                status = int(line.split()[1]) if line.startswith(b"HTTP/") else "closed"
+                break
+            writer.write(b" ")
+            await writer.drain()
+    except (ConnectionError, IndexError, ValueError):
+        status = "reset"
+    finally:
+        writer.close()
+    return status, time.monotonic() - start
