@@ -292,8 +292,8 @@ def _slow_clients(tmp: Path, cap: int, body_read_s: float) -> dict[str, Any]:
     return {
         "cap": cap, "body_read_s": body_read_s, "clients": cap + extra, "answers": statuses,
         "held_until_the_body_timeout": len(timed_out),
-        "seconds_to_408": percentiles(timed_out) if timed_out else None,
-        "shed_503": len(shed), "seconds_to_503": percentiles(shed) if shed else None,
+        "time_to_408": percentiles(timed_out) if timed_out else None,
+        "shed_503": len(shed), "time_to_503": percentiles(shed) if shed else None,
         "server_open_files_peak": max(fds) if fds else None,
         "healthz_during_flood": samples.phase("healthz", t0, t_flood_end),
         "rest_act_during_flood": samples.phase("rest_act", t0, t_flood_end),
