@@ -21,6 +21,11 @@ SOURCE=${2:?usage: build-steps.sh VENV SOURCE_DIR}
 EXTRAS=${COEXIST_EXTRAS:-serve,postgres}
 PYTHON=${PYTHON:-python3.11}
 
+# pip's own configuration, when the image build hands it in as secrets (docs/deploying.md): a
+# pip.conf (index, find-links, trusted hosts) and a CA bundle for a TLS-intercepting proxy.
+if [ -s /run/secrets/pipconf ]; then export PIP_CONFIG_FILE=/run/secrets/pipconf; fi
+if [ -s /run/secrets/pipcert ]; then export PIP_CERT=/run/secrets/pipcert; fi
+
 "$PYTHON" -m venv "$VENV"
 # Every package at the version requirements.lock.txt pins; the venv's own pip is used as it is.
 LOCK="$SOURCE/requirements.lock.txt"

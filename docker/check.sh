@@ -6,7 +6,11 @@
 #   - haproxy.cfg's servers are the compose replicas on their exposed ports (and `haproxy -c`
 #     accepts the file when haproxy is installed);
 #   - the Dockerfile RUNs build-steps.sh, copies only files that exist, ends as a non-root user
-#     with a health check, and installs no build tools in its final stage;
+#     with a health check, and installs no build tools in its final stage; it has no `# syntax=`
+#     line, no COEXIST_* ARG before the apt-get layer, and takes pip's configuration as a secret;
+#   - one root .dockerignore lets through exactly what is copied; one service builds each image;
+#     every service with an artifact root has it on a volume; gRPC servers checked on the REST
+#     port are checked over HTTP/1.1;
 #   - the shell scripts parse.
 # The build itself (build-steps.sh into a fresh virtual environment, then a smoke test) is run
 # by the test, which takes a minute.
@@ -126,10 +130,41 @@ if not users or users[-1] in ("root", "0"):
     problems.append("Dockerfile: the final stage must run as a non-root user")
 if re.search(r"build-essential|gcc|apt-get install", final):
     problems.append("Dockerfile: build tools installed in the final stage")
-ignore = (here / "Dockerfile.dockerignore").read_text()
+ignore_file = root / ".dockerignore"  # the classic builder reads only this one
+if (here / "Dockerfile.dockerignore").exists():
+    problems.append("docker/Dockerfile.dockerignore: only BuildKit reads it; keep one .dockerignore at the root")
+ignore = ignore_file.read_text() if ignore_file.exists() else ""
+if not ignore.lstrip().startswith("#") or "\n*\n" not in f"\n{ignore}":
+    problems.append(".dockerignore must exclude everything (`*`) and let through what is copied")
 for src in re.findall(r"^COPY\s+(?!--from)(\S+)", dockerfile, flags=re.M):
     if f"!{src.rstrip('/')}" not in ignore.replace("/\n", "\n"):
-        problems.append(f"Dockerfile.dockerignore leaves out {src}, which the Dockerfile copies")
+        problems.append(f".dockerignore leaves out {src}, which the Dockerfile copies")
+if re.search(r"^#\s*syntax\s*=", dockerfile, flags=re.M):
+    problems.append("Dockerfile: a `# syntax=` line makes BuildKit fetch a frontend from a registry")
+build_stage = stages[1] if len(stages) > 2 else ""
+apt_at = build_stage.find("apt-get install")
+for arg in re.finditer(r"^ARG\s+(COEXIST_\w+)", build_stage, flags=re.M):
+    if 0 <= arg.start() < apt_at:
+        problems.append(f"Dockerfile: ARG {arg.group(1)} before the apt-get layer rebuilds it per variant")
+if "--mount=type=secret,id=pipconf" not in dockerfile:
+    problems.append("Dockerfile: the install step takes no pip configuration (secret id=pipconf)")
+builders: dict[str, list[str]] = {}
+for name, svc in services.items():
+    if "build" in svc:
+        builders.setdefault(default_of(str(svc.get("image", name))), []).append(name)
+for image, names in builders.items():
+    if len(names) > 1:
+        problems.append(f"compose: {names} all build {image}; one service should, the rest use it")
+for name, svc in services.items():
+    env = svc.get("environment") or {}
+    root_dir = env.get("COEXIST_ARTIFACT_ROOT") if isinstance(env, dict) else None
+    if root_dir and not any(default_of(str(m)).split(":")[1:2] == [root_dir]
+                            for m in svc.get("volumes") or []):
+        problems.append(f"services.{name}: COEXIST_ARTIFACT_ROOT {root_dir} is not on a volume")
+for line in re.findall(r"^\s*server\s.*$", haproxy, flags=re.M):
+    if " proto h2" in line and re.search(r"\bcheck port\b", line) and "check-proto h1" not in line:
+        problems.append(f"haproxy.cfg: `{line.strip()}` checks an HTTP/1.1 port speaking h2 "
+                        "(add check-proto h1)")
 
 if problems:
     print("docker/ check failed:", *problems, sep="\n  ", file=sys.stderr)

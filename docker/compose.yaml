@@ -15,11 +15,9 @@
 
 name: coexist
 
+# One service builds the image (migrate, which runs first); the replicas run what it built.
 x-coexist-image: &coexist-image
   image: ${COEXIST_IMAGE:-coexist:latest}
-  build:
-    context: ..
-    dockerfile: docker/Dockerfile
 
 x-store-env: &store-env
   COEXIST_DATABASE_URL_FILE: /run/secrets/database_url
@@ -70,10 +68,16 @@ services:
 
   migrate:
     <<: *coexist-image
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
     command: ["store", "upgrade"]
     environment:
       <<: *store-env
     secrets: [database_url]
+    # `compose run --rm migrate store import …` writes artifacts the replicas must read
+    volumes:
+      - artifacts:/var/lib/coexist/artifacts
     depends_on:
       postgres:
         condition: service_healthy

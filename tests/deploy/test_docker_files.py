@@ -23,7 +23,7 @@ from service.process import free_port
 
 REPO = Path(__file__).resolve().parents[2]
 DOCKER = REPO / "docker"
-# What the Dockerfile's build stage copies into /src (and Dockerfile.dockerignore lets through).
+# What the Dockerfile's build stage copies into /src (and the root .dockerignore lets through).
 BUILD_CONTEXT = ("pyproject.toml", "README.md", "requirements.lock.txt", "policy_store", "service", "trainer")
 
 
