@@ -10,7 +10,7 @@ PIP     := $(BIN)/python -m pip --no-input
 EXTRAS_all  := serve,train,postgres,distributed,dev
 EXTRAS_demo := serve,train
 
-.PHONY: install demo test bench lint lock proto clean fuzz browser
+.PHONY: install demo test bench lint lock proto clean fuzz browser deploy-test
 
 install: $(VENV)/.installed-all
 
@@ -49,6 +49,14 @@ browser:
 
 bench: install
 	$(BIN)/python -m benchmarks.run
+
+# The container deployment for real (tests/deploy/test_compose.py): a Docker engine (installed
+# and started when absent; needs root), the image built from a clean clone of HEAD, compose up on
+# loopback, calls through HAProxy, a replica and PostgreSQL stopped, everything down again.
+# About 10 minutes the first time; not part of `make test`. Figures: benchmarks/results/deploy.json.
+deploy-test: install
+	COEXIST_DEPLOY_TEST=1 COEXIST_DEPLOY_FIGURES=benchmarks/results/deploy.json \
+		$(BIN)/python -m pytest -p no:cacheprovider tests/deploy/test_compose.py $(PYTEST_ARGS)
 
 # Schemathesis against a running `coexist serve`, every route (tests/deploy/fuzz.py); the default
 # size sends well over 2,000 requests, `make test` runs a small one.

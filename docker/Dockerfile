@@ -39,7 +39,7 @@ COPY docker/build-steps.sh /usr/local/bin/coexist-build-steps
 # secrets, when given, are files under /run/secrets for this step only (build-steps.sh uses them).
 RUN --mount=type=secret,id=pipconf --mount=type=secret,id=pipcert \
     COEXIST_TORCH_INDEX="${COEXIST_TORCH_INDEX}" COEXIST_EXTRAS="${COEXIST_EXTRAS}" \
-    PYTHON=python3.11 coexist-build-steps /opt/coexist /src
+    COEXIST_TRIM_TORCH=1 PYTHON=python3.11 coexist-build-steps /opt/coexist /src
 
 # --- runtime: the virtual environment, a non-root user, nothing else ------------------------------
 FROM ${PYTHON_IMAGE} AS runtime

@@ -14,6 +14,8 @@
 #                  CPU build of torch==2.13.0 is a local file that pip finds by its configured
 #                  find-links, so the variable stays unset and the step installs offline.
 # PYTHON           the interpreter to build the environment with (default: python3.11)
+# COEXIST_TRIM_TORCH
+#                  1: remove torch's C++ headers and test programs (the image sets it)
 set -eu
 
 VENV=${1:?usage: build-steps.sh VENV SOURCE_DIR}
@@ -41,5 +43,12 @@ fi
 
 # The project itself, not editable: the environment must not point back at the source tree.
 $PIP install --quiet -c "$LOCK" "$SOURCE[$EXTRAS]"
+# COEXIST_TRIM_TORCH=1 (the Dockerfile's): drop what only building or testing C++ against torch
+# uses (headers, C++ test programs, protoc), about 190 MB that no coexist process ever opens.
+if [ "${COEXIST_TRIM_TORCH:-0}" = 1 ]; then
+  TORCH=$("$VENV/bin/python" -c "import os, importlib.util as u; print(os.path.dirname(u.find_spec('torch').origin))")
+  rm -rf "$TORCH/include" "$TORCH/test"
+  find "$TORCH/bin" -maxdepth 1 -type f ! -name torch_shm_manager -delete
+fi
 "$VENV/bin/python" -c "import torch, sys; assert torch.__version__.startswith('2.13.0'), torch.__version__"
 "$VENV/bin/coexist" --help >/dev/null

@@ -36,12 +36,13 @@ CACHE = Path(os.environ.get("COEXIST_DEPLOY_CACHE", "/var/tmp/coexist-deploy"))
 DOCKERD_FLAGS = ["--iptables=false", "--ip-forward=false", "--ip-masq=false", "--bridge=none"]
 
 
-def run(*cmd: str, timeout: float = 600, check: bool = True, **kw: object) -> subprocess.CompletedProcess[str]:
+def run(*cmd: str, timeout: float = 600, check: bool = True, cwd: Path | None = None,
+        env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     """A command, its output captured as text; CalledProcessError (with the output) on failure."""
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, **kw)  # type: ignore[call-overload]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env)
     if check and result.returncode != 0:
         raise subprocess.CalledProcessError(result.returncode, cmd, result.stdout, result.stderr)
-    return result  # type: ignore[no-any-return]
+    return result
 
 
 def _sudo() -> list[str]:
@@ -105,7 +106,9 @@ def _pip_config() -> dict[str, list[str]]:
         key, _, value = line.partition("=")
         name = key.split(".", 1)[-1]
         if name in ("index-url", "extra-index-url", "find-links", "cert", "trusted-host"):
-            found.setdefault(name, []).extend(value.strip().strip("'\"").split())
+            for item in value.strip().strip("'\"").split():
+                if item not in found.setdefault(name, []):  # the same folder from two config files
+                    found[name].append(item)
     return found
 
 
@@ -121,21 +124,23 @@ def pip_secrets(workdir: Path) -> Iterator[tuple[Path, Path | None]]:
     config = _pip_config()
     servers: list[http.server.ThreadingHTTPServer] = []
 
-    def reachable(location: str) -> str:
-        path = location.removeprefix("file://")
-        if "://" in path:
+    def reachable(location: str, index: bool) -> str:
+        path = Path(location.removeprefix("file://"))
+        if "://" in str(path):
             return location  # already a URL the build can reach (host networking)
-        if not Path(path).is_dir():
+        if not path.is_dir():
             return ""
+        # an index's pages link to files beside it (../../files/...): serve its parent
+        root = path.parent if index else path
         server = http.server.ThreadingHTTPServer(
-            ("127.0.0.1", 0), functools.partial(_Quiet, directory=path))
+            ("127.0.0.1", 0), functools.partial(_Quiet, directory=str(root)))
         threading.Thread(target=server.serve_forever, daemon=True).start()
         servers.append(server)
-        return f"http://127.0.0.1:{server.server_address[1]}/"
+        return f"http://127.0.0.1:{server.server_address[1]}/" + (f"{path.name}/" if index else "")
 
     lines = ["[global]"]
     for key in ("index-url", "extra-index-url", "find-links"):
-        urls = [u for u in (reachable(v) for v in config.get(key, [])) if u]
+        urls = [u for u in (reachable(v, key != "find-links") for v in config.get(key, [])) if u]
         if urls:
             lines.append(f"{key} = " + " ".join(urls))
     hosts = sorted(set(config.get("trusted-host", [])) | ({"127.0.0.1"} if servers else set()))
