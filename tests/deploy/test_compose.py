@@ -42,9 +42,11 @@ PROJECT = "coexist-deploy-test"
 ENV, GOAL = "foraging", "collect_food"
 POLICY = f"{ENV}/task/{GOAL}"
 
-pytestmark = pytest.mark.skipif(
-    os.environ.get("COEXIST_DEPLOY_TEST") != "1",
-    reason="the container deployment runs with `make deploy-test` (a Docker engine, ~10 min)")
+pytestmark = [
+    pytest.mark.skipif(os.environ.get("COEXIST_DEPLOY_TEST") != "1",
+                       reason="the container deployment runs with `make deploy-test` (Docker, ~10 min)"),
+    pytest.mark.timeout(3600),  # the first run installs the engine and builds every image
+]
 
 FIGURES: dict[str, Any] = {}
 
@@ -207,7 +209,7 @@ def test_1_the_zoo_is_served_through_haproxy_over_rest_and_grpc(stack: Stack) ->
 
     t = time.monotonic()
     with GrpcClient(f"127.0.0.1:{stack.ports['lb_grpc']}", token=stack.tokens["infer"], timeout=10) as client:
-        for _ in range(20):  # per call over one connection: both replicas answer
+        for _ in range(20):  # HTTP/2 through HAProxy, balanced per call
             response = client.act(ENV, GOAL, _observation(), sample=False)
             assert response.versions["task"] == f"{POLICY}@1"
     FIGURES["grpc_20_calls_through_haproxy_s"] = round(time.monotonic() - t, 2)
