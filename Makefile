@@ -53,7 +53,7 @@ bench: install
 # The container deployment for real (tests/deploy/test_compose.py): a Docker engine (installed
 # and started when absent; needs root), the image built from a clean clone of HEAD, compose up on
 # loopback, calls through HAProxy, a replica and PostgreSQL stopped, everything down again.
-# About 10 minutes the first time; not part of `make test`. Figures: benchmarks/results/deploy.json.
+# About 5 minutes with every image built from nothing; not part of `make test`. Figures: benchmarks/results/deploy.json.
 deploy-test: install
 	COEXIST_DEPLOY_TEST=1 COEXIST_DEPLOY_FIGURES=benchmarks/results/deploy.json \
 		$(BIN)/python -m pytest -p no:cacheprovider tests/deploy/test_compose.py $(PYTEST_ARGS)

@@ -1,6 +1,6 @@
 """The container deployment, for real: the image built from a clean clone, docker/compose.yaml
-brought up, and the service called through HAProxy (`make deploy-test`; about 10 minutes the
-first time on this machine, most of it the image build; skipped by `make test`).
+brought up, and the service called through HAProxy (`make deploy-test`; about 5 minutes with every
+image built from nothing, most of it the image builds; skipped by `make test`).
 
 One stack, brought up once, then in order:
 
@@ -44,7 +44,7 @@ POLICY = f"{ENV}/task/{GOAL}"
 
 pytestmark = [
     pytest.mark.skipif(os.environ.get("COEXIST_DEPLOY_TEST") != "1",
-                       reason="the container deployment runs with `make deploy-test` (Docker, ~10 min)"),
+                       reason="the container deployment runs with `make deploy-test` (Docker, ~5 min)"),
     pytest.mark.timeout(3600),  # the first run installs the engine and builds every image
 ]
 
