@@ -115,16 +115,18 @@ def envs(
 
 @envs_app.command("register")
 def envs_register(
-    name: Annotated[str | None, typer.Argument(help="A built-in environment (cooking, ...).")] = None,
+    name: Annotated[str | None, typer.Argument(
+        help="An installed environment (cooking, ..., or a plugin's), or module:factory.")] = None,
     from_json: Annotated[Path | None, typer.Option(
         "--from-json", help="A JSON file: name, observation_shapes, action_count, goals, options."
     )] = None,
-    all_builtin: Annotated[bool, typer.Option("--all", help="Register every built-in.")] = False,
+    all_builtin: Annotated[bool, typer.Option("--all", help="Register every installed environment.")] = False,
     database_url: DatabaseOpt = None,
     artifact_root: ArtifactOpt = None,
     by: ActorOpt = None,
 ) -> None:
-    """Register an environment: a built-in one by name, or any from a JSON declaration."""
+    """Register an environment: an installed one by name (or module:factory), or any from a JSON
+    declaration."""
     decls: list[dict[str, Any]] = []
     if from_json is not None:
         decl = _read_json(from_json, "environment declaration")
@@ -136,10 +138,16 @@ def envs_register(
 
         wanted = list(builtin.names()) if all_builtin else [name] if name else []
         if not wanted:
-            _fail("name a built-in environment, or pass --all or --from-json")
+            _fail("name an installed environment, or pass --all or --from-json")
         for env_name in wanted:
             try:
-                decls.append(builtin.make(env_name).spec().as_dict())
+                env = builtin.make(env_name)
+                from trainer.env_check import views_match_spec
+
+                wrong = views_match_spec(env)  # the store never records a spec the env does not produce
+                if wrong:
+                    _fail(f"{env_name}: {wrong}; run `coexist env check {env_name}`")
+                decls.append(env.spec().as_dict())
             except ModuleNotFoundError as exc:
                 message = missing_extra_message(exc)
                 _fail(f"{message}; or declare it with --from-json" if message else str(exc))

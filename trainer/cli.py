@@ -12,7 +12,7 @@ from typing import Any
 import typer
 
 env_app = typer.Typer(
-    help="The paper's environments: list, describe, render episodes.", no_args_is_help=True
+    help="Environments (the paper's and installed plugins): list, check, describe, render.", no_args_is_help=True
 )
 
 _OPTION_HELP = (
@@ -29,6 +29,27 @@ def list_envs() -> None:
     for name in envs.names():
         spec = envs.make(name).spec()
         typer.echo(json.dumps(spec.as_dict()))
+
+
+@env_app.command("check")
+def check_env(
+    name: str = typer.Argument(..., help="A registered environment name, or module:factory."),
+    option: list[str] = typer.Option([], "--option", "-o", help=_OPTION_HELP),
+) -> None:
+    """Check that an environment keeps coexist's contract (PettingZoo's API tests, the views, the
+    goals, the spec as the store records it); exit 1 on any failure."""
+    from trainer.env_check import check
+
+    with _clean_errors():
+        findings = check(name, parse_options(option))
+    for f in findings:
+        mark = "ok  " if f.ok else "FAIL"
+        typer.echo(f"{mark} {f.check}" + (f": {f.detail}" if f.detail else ""))
+    failed = [f for f in findings if not f.ok]
+    if failed:
+        typer.echo(f"{name}: {len(failed)} of {len(findings)} checks failed", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"{name}: all {len(findings)} checks passed")
 
 
 @env_app.command("show")

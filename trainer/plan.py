@@ -163,10 +163,12 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
     for key in ("name", "env"):
         if not isinstance(raw.get(key), str) or not raw[key]:
             raise PlanError(f"{source}: '{key}' must be a non-empty string")
-    name, env_name = raw["name"], raw["env"]
-    try:
+    name = raw["name"]
+    try:  # a registered name, or module:factory (then the store knows it by its spec's name)
+        env_name = envs.resolve(raw["env"])
         probe = envs.make(env_name)
         env_goals, env_revision = tuple(probe.goals), probe.spec().revision
+        task_shape = tuple(probe.spec().observation_shapes["task"])
     except ValueError as exc:
         raise PlanError(f"{source}: env: {exc}") from None
     seeds = raw.get("seeds", [0])
@@ -183,7 +185,8 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
         raise PlanError(f"{source}: a plan needs a [task] section (everything else reads task policies)")
     base_ppo = _table(raw, "ppo", source)
     network = _table(raw, "network", source)
-    network.setdefault("conv", env_name != "particle")  # the paper: FC only on particle (§3.5)
+    # the paper (§3.5): a convolution first on grids, FC only on particle; flat views: FC
+    network.setdefault("conv", len(task_shape) == 3 and env_name != "particle")
     base_options = _table(raw, "env_options", source)
 
     sections: dict[str, dict[str, Any]] = {}
@@ -482,7 +485,13 @@ def register_environment(store: Any, env_name: str, actor: str) -> None:
         return
     except NotFoundError:
         pass
-    spec = envs.make(env_name).spec().as_dict()
+    from trainer.env_check import views_match_spec
+
+    env = envs.make(env_name)
+    wrong = views_match_spec(env)  # the store never records a spec the env does not produce
+    if wrong:
+        raise PlanError(f"environment {env_name!r}: {wrong}; run `coexist env check {env_name}`")
+    spec = env.spec().as_dict()
     store.register_environment(spec["name"], spec["observation_shapes"], spec["action_count"],
                                spec["goals"], spec["options"], actor=actor)
 

@@ -1,44 +1,137 @@
-"""The paper's three environments as PettingZoo parallel environments.
+"""Environments by name: the paper's three and any installed plugin, as PettingZoo parallel envs.
 
-``make(name, **options)`` builds one; ``names()`` lists them. Each returned env is a
-``pettingzoo.ParallelEnv`` that also implements :class:`trainer.envs.base.CoexistEnvMixin`.
+Every environment is a ``pettingzoo.ParallelEnv`` that also implements
+:class:`trainer.envs.base.CoexistEnvMixin` (the task, interaction and goal-inference views, the
+goals, the spec). They are found the way Gymnasium and PettingZoo users expect:
+
+- **by name, through Python entry points** of the group ``coexist.environments``
+  (``name = "package.module:factory"``). The built-in ``cooking``, ``particle`` and ``foraging``
+  are registered so too, by this project's own ``pyproject.toml``: there is one path, not two.
+- **by an explicit ``module:factory``** anywhere a name is accepted (plans, ``coexist env``,
+  ``coexist store envs register``, ``coexist evaluate``). The environment's name is then its
+  ``spec().name``; once resolved, that name works in this process and in the processes it starts
+  (it is carried in ``COEXIST_ENVIRONMENTS``, ``name=module:factory`` pairs separated by commas).
+
+``make(name, **options)`` builds one; ``names()`` lists the installed ones; ``resolve(name)``
+gives the name the store records. ``coexist env check NAME`` (:mod:`trainer.env_check`) tells a
+plugin's author whether an environment keeps the contract.
+
+This package imports nothing else of the project.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+from functools import lru_cache
+from importlib import metadata
 from typing import Any
 
 from trainer.envs.base import GI_HISTORY, VIEWS, CoexistEnvMixin, EnvSpec
 
-# name -> "module:factory"; modules are imported on first use so importing this package stays cheap.
-_REGISTRY: dict[str, str] = {
-    "cooking": "trainer.envs.cooking:env",
-    "particle": "trainer.envs.particle:env",
-    "foraging": "trainer.envs.foraging:env",
-}
+ENTRY_POINT_GROUP = "coexist.environments"
+CARRIED = "COEXIST_ENVIRONMENTS"
 
 
 class UnknownEnvironmentError(ValueError):
-    """Raised for an environment name that is not registered."""
+    """Raised for an environment name that no installed plugin registers, or an ambiguous one."""
+
+
+@lru_cache(maxsize=1)
+def _installed() -> dict[str, tuple[str, ...]]:
+    """name -> the distinct "module:factory" targets installed packages register for it."""
+    found: dict[str, list[str]] = {}
+    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        targets = found.setdefault(ep.name, [])
+        label = f"{ep.value} (from {ep.dist.name if ep.dist else 'an unknown distribution'})"
+        if all(not t.startswith(f"{ep.value} ") for t in targets):
+            targets.append(label)
+    return {name: tuple(t) for name, t in found.items()}
+
+
+def refresh() -> None:
+    """Forget the entry points read so far (after installing a plugin in this process)."""
+    _installed.cache_clear()
+
+
+def _carried() -> dict[str, str]:
+    pairs = (p.split("=", 1) for p in os.environ.get(CARRIED, "").split(",") if "=" in p)
+    return {name.strip(): target.strip() for name, target in pairs}
 
 
 def names() -> tuple[str, ...]:
-    """The registered environment names."""
-    return tuple(_REGISTRY)
+    """The installed environment names, sorted (the built-ins among them)."""
+    return tuple(sorted(set(_installed()) | set(_carried())))
+
+
+def _target(name: str) -> str:
+    """The "module:factory" that builds ``name``."""
+    if ":" in name:
+        return name
+    carried = _carried()
+    if name in carried:
+        return carried[name]
+    targets = _installed().get(name)
+    if not targets:
+        known = ", ".join(names()) or "none"
+        raise UnknownEnvironmentError(
+            f"unknown environment {name!r}; installed: {known} (a plugin registers one under the "
+            f"entry point group {ENTRY_POINT_GROUP!r}, or name it as module:factory)")
+    if len(targets) > 1:
+        raise UnknownEnvironmentError(
+            f"environment {name!r} is registered by more than one plugin: {'; '.join(targets)}; "
+            "uninstall one, or name the one you mean as module:factory")
+    return targets[0].split(" ", 1)[0]
+
+
+def factory(name: str) -> Any:
+    """The callable that builds environment ``name`` (a registered name or ``module:factory``)."""
+    target = _target(name)
+    module_name, _, attr = target.partition(":")
+    if not module_name or not attr:
+        raise UnknownEnvironmentError(f"{target!r} is not of the form module:factory")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and module_name.startswith(exc.name):  # the plugin's own module, not a dependency
+            raise UnknownEnvironmentError(f"environment {name!r}: no module {module_name!r}") from None
+        raise
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        raise UnknownEnvironmentError(f"environment {name!r}: {module_name} has no {attr!r}") from None
 
 
 def make(name: str, **options: Any) -> Any:
-    """Build environment ``name`` with ``options`` (see each environment's docstring)."""
+    """Build environment ``name`` (a registered name or ``module:factory``) with ``options``."""
+    env = factory(name)(**options)
+    if ":" in name:
+        _carry(env, name)
+    return env
+
+
+def resolve(name: str) -> str:
+    """The name the store records for ``name``: itself, or the ``spec().name`` of a
+    ``module:factory`` (which from then on resolves in this process and its children)."""
+    if ":" not in name:
+        _target(name)  # unknown or ambiguous names fail here
+        return name
+    return str(make(name).spec().name)
+
+
+def _carry(env: Any, target: str) -> None:
+    spec = getattr(env, "spec", None)
+    if not callable(spec):
+        return
     try:
-        target = _REGISTRY[name]
-    except KeyError:
-        raise UnknownEnvironmentError(
-            f"unknown environment {name!r}; known: {', '.join(_REGISTRY)}"
-        ) from None
-    module_name, factory = target.split(":")
-    module = importlib.import_module(module_name)
-    return getattr(module, factory)(**options)
+        spec_name = str(spec().name)
+    except Exception:  # a broken plugin: `coexist env check` says what is wrong
+        return
+    carried = _carried()
+    if carried.get(spec_name) != target and spec_name not in _installed():
+        carried[spec_name] = target
+        os.environ[CARRIED] = ",".join(f"{k}={v}" for k, v in sorted(carried.items()))
 
 
-__all__ = ["GI_HISTORY", "VIEWS", "CoexistEnvMixin", "EnvSpec", "UnknownEnvironmentError", "make", "names"]
+__all__ = ["ENTRY_POINT_GROUP", "GI_HISTORY", "VIEWS", "CoexistEnvMixin", "EnvSpec",
+           "UnknownEnvironmentError", "factory", "make", "names", "refresh", "resolve"]
