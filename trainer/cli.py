@@ -12,7 +12,8 @@ from typing import Any
 import typer
 
 env_app = typer.Typer(
-    help="Environments (the paper's and installed plugins): list, check, describe, render.", no_args_is_help=True
+    help="Environments (the paper's and installed plugins): list, check, describe, render.",
+    no_args_is_help=True
 )
 
 _OPTION_HELP = (

@@ -105,6 +105,8 @@ class Checker:
         except _Failed as exc:
             self.findings.append(Finding(check, False, str(exc)))
             return False
+        except envs.UnknownEnvironmentError:
+            raise  # not the plugin's fault: a name that finds nothing is bad input
         except Exception as exc:  # a plugin that raises: say where and what
             self.findings.append(Finding(check, False, f"raised {type(exc).__name__}: {exc}"))
             return False
@@ -140,7 +142,7 @@ class Checker:
             env = self.make()
         except envs.UnknownEnvironmentError:
             raise
-        except Exception as exc:
+        except Exception as exc:  # the plugin's own code
             raise _Failed(f"the factory raised {type(exc).__name__}: {exc}") from None
         self.env = env
         return type(env).__name__
@@ -210,7 +212,8 @@ class Checker:
             env = self.make(n_agents=n)
             agents = list(env.possible_agents)
             if agents != [f"agent_{i}" for i in range(n)]:
-                raise _Failed(f"with n_agents={n}, possible_agents must be agent_0 … agent_{n - 1}, got {agents}")
+                raise _Failed(f"with n_agents={n}, possible_agents must be agent_0 … agent_{n - 1}, "
+                              f"got {agents}")
         return f"n_agents 2–{self.spec.max_agents}"
 
     def _goals_for_check(self) -> None:
@@ -246,11 +249,15 @@ class Checker:
             for key in a:
                 if not np.array_equal(a[key], b[key]):
                     raise _Failed(f"{key} differs at step {t} between two episodes with seed 7 and the "
-                                  "same actions: draw randomness only from the generator reset(seed=...) seeds")
+                                  "same actions: draw randomness only from the generator that "
+                                  "reset(seed=...) seeds")
 
     def _interaction(self) -> str:
         n = max(2, min(3, self.spec.max_agents))
-        make = (lambda: self.make(n_agents=n))
+
+        def make() -> Any:
+            return self.make(n_agents=n)
+
         for env, _ in _episode(make, seed=3):
             agents = list(env.possible_agents)
             focal = agents[0]
@@ -289,13 +296,15 @@ class Checker:
                 try:
                     self.make().reset(seed=0, options={"goals": goals})
                 except Exception as exc:
-                    raise _Failed(f"reset(options={{'goals': {goals}}}) raised {type(exc).__name__}: {exc}; "
-                                  f"expected every goal that goals_for({agent!r}) lists to be accepted") from None
+                    raise _Failed(f"reset(options={{'goals': {goals}}}) raised {type(exc).__name__}: "
+                                  f"{exc}; expected every goal that goals_for({agent!r}) lists to be "
+                                  "accepted") from None
         try:
             self.make().reset(seed=0, options={"goals": ["no such goal"] * len(agents)})
         except Exception:
             return
-        raise _Failed("reset(options={'goals': ['no such goal', …]}) was accepted: an unknown goal must raise")
+        raise _Failed("reset(options={'goals': ['no such goal', …]}) was accepted: an unknown goal "
+                      "must raise")
 
     def _store_roundtrip(self) -> None:
         from policy_store.store import PolicyStore
@@ -314,7 +323,8 @@ class Checker:
             finally:
                 store.close()
         recorded = {"observation_shapes": {k: list(v) for k, v in back.observation_shapes.items()},
-                    "action_count": back.action_count, "goals": list(back.goals), "options": dict(back.options)}
+                    "action_count": back.action_count, "goals": list(back.goals),
+                    "options": dict(back.options)}
         declared = {k: d[k] for k in recorded}
         if json.loads(json.dumps(recorded)) != json.loads(json.dumps(declared)):
             raise _Failed(f"the store records {recorded}, not spec()'s {declared}")

@@ -92,4 +92,4 @@ def test_cli_errors_are_one_line_and_non_zero(cli, tmp_path: Path) -> None:  # t
     assert "cannot read weights" in cli("register", "toy", "task", "red", "--weights",
                                         str(tmp_path / "missing"), code=1)
     assert "invalid version number" in cli("show", "toy/task/red@x", code=1)
-    assert "name a built-in environment" in cli("envs", "register", code=1)
+    assert "name an installed environment" in cli("envs", "register", code=1)
