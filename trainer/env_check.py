@@ -15,8 +15,8 @@ expected. In order:
    deterministic under a seed;
 6. the interaction view depends on which other agent is paired;
 7. the goal-inference view holds the agent's last ``GI_HISTORY`` task views, oldest first;
-8. ``reset(options={"goals": ...})`` accepts every goal an agent can pursue, and refuses one the
-   environment does not have.
+8. ``reset(options={"goals": ...})`` accepts every goal an agent can pursue, names each agent's
+   goal in its info (``infos[agent]["goal"]``), and refuses a goal the environment does not have.
 """
 
 from __future__ import annotations
@@ -294,11 +294,16 @@ class Checker:
                 goals = [goal if j == i else (_goals_for(self.env, a) or self.spec.goals)[0]
                          for j, a in enumerate(agents)]
                 try:
-                    self.make().reset(seed=0, options={"goals": goals})
+                    _, infos = self.make().reset(seed=0, options={"goals": goals})
                 except Exception as exc:
                     raise _Failed(f"reset(options={{'goals': {goals}}}) raised {type(exc).__name__}: "
                                   f"{exc}; expected every goal that goals_for({agent!r}) lists to be "
                                   "accepted") from None
+                told = {a: (infos.get(a) or {}).get("goal") for a in agents}
+                if told != dict(zip(agents, goals, strict=True)):
+                    raise _Failed(f"reset(options={{'goals': {goals}}}) returned infos whose 'goal' entries "
+                                  f"are {told}: each agent's info must name its goal (goal inference "
+                                  "labels its data with it)")
         try:
             self.make().reset(seed=0, options={"goals": ["no such goal"] * len(agents)})
         except Exception:

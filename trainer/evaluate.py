@@ -214,8 +214,8 @@ def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed:
                   alias: str) -> list[EpisodeResult]:
     worlds = []
     for s in episode_seeds:
-        env = envs.make(scenario.env, n_agents=scenario.n_agents, goals=list(combo), **scenario.env_options)
-        env.reset(seed=s)
+        env = envs.make(scenario.env, n_agents=scenario.n_agents, **scenario.env_options)
+        env.reset(seed=s, options={"goals": list(combo)})  # the contract every env keeps
         rng = np.random.default_rng(s)
         others = {f"agent_{i}": PolicyActor(policies.network("task", combo[i]), rng)
                   for i in range(1, scenario.n_agents)}

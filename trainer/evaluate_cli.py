@@ -9,7 +9,8 @@ import typer
 
 
 def evaluate_command(
-    env: Annotated[str, typer.Argument(help="cooking | particle | foraging")],
+    env: Annotated[str, typer.Argument(
+        help="cooking | particle | foraging, an installed plugin's name, or module:factory")],
     agents: Annotated[int, typer.Option(help="Agents present (agent_0 is the focal agent).")] = 2,
     combination: Annotated[list[str] | None, typer.Option(
         "--combination", "-c", help="Goals of agent_0, agent_1, ... comma-separated (repeatable).")] = None,
@@ -47,6 +48,13 @@ def evaluate_command(
         seed_list = tuple(int(s) for s in seeds.split(",") if s.strip())
     except ValueError:
         typer.echo(f"error: --seeds must be integers, got {seeds!r}", err=True)
+        raise typer.Exit(2) from None
+    from trainer import envs
+
+    try:
+        env = envs.resolve(env)  # module:factory: the store knows it by its spec's name
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     options: dict[str, object] = {}
     if env == "cooking":

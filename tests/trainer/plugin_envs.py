@@ -70,7 +70,8 @@ class Corridor(ParallelEnv, CoexistEnvMixin):
         self._t = 0
         self._history = {a: deque([self.task_observation(a)] * GI_HISTORY, maxlen=GI_HISTORY)
                          for a in self.agents}
-        return {a: self.task_observation(a) for a in self.agents}, {a: {} for a in self.agents}
+        return ({a: self.task_observation(a) for a in self.agents},
+                {a: {"goal": self._goal[a]} for a in self.agents})
 
     def _start(self) -> int:
         return int(self._rng.integers(CELLS))
@@ -224,3 +225,13 @@ class _OddAgents(Corridor):
 
 def odd_agent_names(**options: Any) -> Any:
     return construct(_OddAgents, "corridor", options)
+
+
+class _Untold(Corridor):
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        obs, _ = super().reset(seed=seed, options=options)
+        return obs, {a: {} for a in self.agents}
+
+
+def goal_not_in_infos(**options: Any) -> Any:
+    return construct(_Untold, "corridor", options)

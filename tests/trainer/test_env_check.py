@@ -46,6 +46,7 @@ def test_the_built_ins_pass(env: str) -> None:
     ("accepts_unknown_goal", "reset with goals", "an unknown goal must raise"),
     ("bad_goal_name", "spec as the store records it", "the store refuses spec(): invalid goal 'Left'"),
     ("odd_agent_names", "agent counts", "possible_agents must be agent_0"),
+    ("goal_not_in_infos", "reset with goals", "each agent's info must name its goal"),
 ])
 def test_each_breakage_fails_the_check_that_names_it(factory: str, check_name: str, says: str) -> None:
     failed = _failed(factory)

@@ -13,7 +13,10 @@ part of the environment's declared interface (``observation_shapes``) and are re
 policy store with the environment.
 
 Every environment takes the option ``n_agents`` (agent ``agent_0`` is the focal agent) and
-``reset(seed=..., options={"goals": ...})``. Observations returned by ``reset``/``step`` may share
+``reset(seed=..., options={"goals": ...})`` (one goal per agent; without it, goals are drawn from
+the seeded generator); ``reset`` names each agent's goal in its info, ``infos[agent]["goal"]``.
+All randomness comes from the generator ``reset(seed=...)`` seeds. ``coexist env check NAME``
+tells whether an environment keeps this contract. Observations returned by ``reset``/``step`` may share
 memory with the environment's goal-inference history: copy them before modifying them in place.
 """
 
