@@ -53,6 +53,23 @@ def _act(client: TestClient, token: str) -> Any:
                        json={"env": "toy", "goal": "red", "observation": [0.5] * OBS, "sample": False})
 
 
+def _revoked_takes_effect(store: PolicyStore, client: TestClient, token: str, within_s: float) -> None:
+    """Revoke the robot's token once the store takes writes again; its steps get 401 within
+    ``within_s``."""
+    name = next(t.name for t in store.list_tokens() if t.name.startswith("robot-"))
+    for _ in range(100):  # the pool reconnects once the database is back
+        try:
+            store.revoke_token(name, actor="op")
+            break
+        except Exception:
+            time.sleep(0.1)
+    deadline = time.monotonic() + within_s
+    while _act(client, token).status_code == 200:
+        assert time.monotonic() < deadline, f"a revoked token still works {within_s:.0f} s after"
+        time.sleep(0.05)
+    assert _act(client, token).status_code == 401
+
+
 def test_known_tokens_keep_working_through_an_outage_and_revocation_holds_after(
     proxied_store: tuple[PolicyStore, TcpProxy], tmp_path: Path
 ) -> None:
@@ -76,18 +93,7 @@ def test_known_tokens_keep_working_through_an_outage_and_revocation_holds_after(
             assert _act(client, "cx_unknown-to-anyone").status_code == 503  # cannot tell it is bad
             assert _act(client, "not-even-a-token").status_code == 401  # refused without the store
             proxy.restore()
-            name = next(t.name for t in store.list_tokens() if t.name.startswith("robot-"))
-            for _ in range(50):  # the pool reconnects once the database is back
-                try:
-                    store.revoke_token(name, actor="op")
-                    break
-                except Exception:
-                    time.sleep(0.1)
-            deadline = time.monotonic() + 5.0
-            while _act(client, known).status_code == 200:
-                assert time.monotonic() < deadline, "a revoked token still works 5 s after"
-                time.sleep(0.05)
-            assert _act(client, known).status_code == 401
+            _revoked_takes_effect(store, client, known, within_s=5.0)
             assert _act(client, never_used).status_code == 200
     finally:
         engine.stop()
@@ -158,17 +164,6 @@ def test_known_tokens_keep_working_while_the_database_hangs(
             assert _act(client, never_used).status_code == 503  # cannot be checked: retry
             assert time.monotonic() - t >= 1.9
             proxy.restore()
-            name = next(t.name for t in store.list_tokens() if t.name.startswith("robot-"))
-            for _ in range(100):  # the pool's hung connections give up, new ones go through
-                try:
-                    store.revoke_token(name, actor="op")
-                    break
-                except Exception:
-                    time.sleep(0.1)
-            deadline = time.monotonic() + 20.0
-            while _act(client, known).status_code == 200:
-                assert time.monotonic() < deadline, "a revoked token still works 20 s after"
-                time.sleep(0.05)
-            assert _act(client, known).status_code == 401
+            _revoked_takes_effect(store, client, known, within_s=20.0)  # hung connections give up first
     finally:
         engine.stop()

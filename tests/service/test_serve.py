@@ -25,6 +25,16 @@ def _obs(seed: int) -> list[float]:
     return np.random.default_rng(seed).uniform(0, 1, 18).tolist()
 
 
+def _toy_store(tmp_path: Path) -> tuple[str, str]:
+    """(database URL, artifact root) of a populated toy store under ``tmp_path``."""
+    url, root = f"sqlite:///{tmp_path / 'toy.sqlite'}", str(tmp_path / "art")
+    store = PolicyStore.open(url, root, check_schema=False)
+    store.upgrade()
+    populate(store)
+    store.close()
+    return url, root
+
+
 def _request(**changes: object) -> ActRequest:
     base: dict[str, object] = dict(env="toy", goal="red", observation=_obs(0), sample=False,
                                    others=(OtherAgent("a", _obs(1), goal="blue"),))
@@ -107,11 +117,7 @@ def test_serves_follows_an_alias_and_drains_on_sigterm(
 
 
 def test_a_drain_delay_keeps_answering_while_readiness_says_503(tmp_path: Path) -> None:
-    url, root = f"sqlite:///{tmp_path / 'd.sqlite'}", str(tmp_path / "art")
-    store = PolicyStore.open(url, root, check_schema=False)
-    store.upgrade()
-    populate(store)
-    store.close()
+    url, root = _toy_store(tmp_path)
     port = free_port()
     proc = spawn_serve(port, env={"COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root},
                        extra=["--drain-delay", "1.5"])
@@ -136,11 +142,7 @@ def test_a_drain_delay_keeps_answering_while_readiness_says_503(tmp_path: Path) 
 def test_streams_open_at_shutdown_end_with_unavailable_and_no_traceback(tmp_path: Path) -> None:
     """A stream may go on stepping while the server drains; one still open as the grace ends is
     closed between two steps with UNAVAILABLE, and the log holds no ERROR and no traceback."""
-    url, root = f"sqlite:///{tmp_path / 'g.sqlite'}", str(tmp_path / "art")
-    store = PolicyStore.open(url, root, check_schema=False)
-    store.upgrade()
-    populate(store)
-    store.close()
+    url, root = _toy_store(tmp_path)
     port, grpc_port = free_port(), free_port()
     log = tmp_path / "serve.log"
     with log.open("wb") as out:
@@ -191,11 +193,7 @@ def test_slow_clients_are_shed_beyond_the_cap_and_timed_out_within_it(tmp_path: 
     timeout, and health answers again once they are gone (the ASGI-level tests cannot show this)."""
     from tests.faults import slow_client
 
-    url, root = f"sqlite:///{tmp_path / 'c.sqlite'}", str(tmp_path / "art")
-    store = PolicyStore.open(url, root, check_schema=False)
-    store.upgrade()
-    populate(store)
-    store.close()
+    url, root = _toy_store(tmp_path)
     port = free_port()
     proc = spawn_serve(port, env={"COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root,
                                   "COEXIST_MAX_CONNECTIONS": "16", "COEXIST_BODY_READ_S": "1"})
