@@ -28,7 +28,7 @@ def test_a_plugin_that_keeps_the_contract_passes_every_check() -> None:
     assert len(findings) == 13
 
 
-@pytest.mark.parametrize("env", ["foraging", "particle"])
+@pytest.mark.parametrize("env", ["cooking", "foraging", "particle"])
 def test_the_built_ins_pass(env: str) -> None:
     assert [f for f in check(env) if not f.ok] == []
 
