@@ -153,6 +153,9 @@ def envs_register(
                 _fail(f"{message}; or declare it with --from-json" if message else str(exc))
             except (ValueError, ImportError) as exc:
                 _fail(str(exc))
+            except Exception as exc:  # a plugin's factory that raises
+                _fail(f"{env_name}: the environment's factory raised {type(exc).__name__}: {exc}; "
+                      f"run `coexist env check {env_name}`")
     with _store(database_url, artifact_root) as store:
         for d in decls:
             env = store.register_environment(

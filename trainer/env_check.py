@@ -343,9 +343,13 @@ def check(name: str, options: dict[str, Any] | None = None) -> list[Finding]:
 def views_match_spec(env: Any) -> str | None:
     """Why ``env``'s views after a reset do not have its spec's shapes, or None when they do:
     what registration checks, so that a store never records a spec the env does not produce."""
-    spec = env.spec()
-    env.reset(seed=0)
-    for key, value in _views(env, spec).items():
+    try:
+        spec = env.spec()
+        env.reset(seed=0)
+        views = _views(env, spec)
+    except Exception as exc:  # a plugin that raises or lacks a view
+        return f"its views could not be read ({type(exc).__name__}: {exc})"
+    for key, value in views.items():
         want = _declared(key, spec)
         if value.shape != want:
             return f"{key} has shape {value.shape}, but spec() declares {want}"

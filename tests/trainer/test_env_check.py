@@ -113,5 +113,9 @@ def test_registration_refuses_an_env_whose_views_do_not_match_its_spec(tmp_path:
     assert bad.exit_code == 1 and "has shape (16,), but spec() declares (17,)" in bad.output
     listed = runner.invoke(app, ["store", "envs", *store, "--json"])
     assert json.loads(listed.output) == []  # nothing recorded
+    for broken, says in (("raises", "factory raised RuntimeError: the simulator could not start"),
+                         ("no_gi_view", "its views could not be read (TypeError")):
+        refused = runner.invoke(app, ["store", "envs", "register", f"{PLUGINS}:{broken}", *store])
+        assert refused.exit_code == 1 and says in refused.output, refused.output
     ok = runner.invoke(app, ["store", "envs", "register", f"{PLUGINS}:good", *store])
     assert ok.exit_code == 0 and "registered environment corridor (3 goals)" in ok.output

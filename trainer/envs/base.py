@@ -15,7 +15,8 @@ policy store with the environment.
 Every environment takes the option ``n_agents`` (agent ``agent_0`` is the focal agent) and
 ``reset(seed=..., options={"goals": ...})`` (one goal per agent; without it, goals are drawn from
 the seeded generator); ``reset`` names each agent's goal in its info, ``infos[agent]["goal"]``.
-All randomness comes from the generator ``reset(seed=...)`` seeds. ``coexist env check NAME``
+All randomness comes from the generator ``reset(seed=...)`` seeds. Action 0 is the neutral
+action ("stay"): coexist gives it to agents that have no policy in a scenario. ``coexist env check NAME``
 tells whether an environment keeps this contract. Observations returned by ``reset``/``step`` may share
 memory with the environment's goal-inference history: copy them before modifying them in place.
 """
