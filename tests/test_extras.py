@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_lock import LOCK, ROOT, install_disagreements, parse_lock
+from tests.lockfile import LOCK, ROOT, install_disagreements, parse_lock
 
 pytestmark = [
     pytest.mark.slow,

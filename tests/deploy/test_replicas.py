@@ -36,7 +36,6 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.pool import NullPool
 
 from policy_store.store import PolicyStore
-from tests.conftest import POSTGRES_URL
 from tests.deploy.cluster import REPO, Replica, RoundRobin
 from tests.policy_store.helpers import toy_spec, toy_weights
 from tests.service.helpers import populate
@@ -117,9 +116,10 @@ class Deployment:
 
 
 def _admin_url() -> str:
-    if not POSTGRES_URL:
+    url = os.environ.get("COEXIST_TEST_POSTGRES_URL")
+    if not url:
         pytest.skip("COEXIST_TEST_POSTGRES_URL is not set: the replicated deployment tests are skipped")
-    return POSTGRES_URL
+    return url
 
 
 @pytest.fixture

@@ -14,24 +14,12 @@ from service.blending import blend_log, log_softmax
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, NotFoundError, NotServableError
-from service.schema import ActRequest, OtherAgent
+from service.schema import OtherAgent
+from tests.service.helpers import BAD_REQUESTS
+from tests.service.helpers import toy_obs as _obs
+from tests.service.helpers import toy_request as _request
 
-OBS = 18  # the toy env's 2×3×3 view
 GOALS = ["red", "green", "blue"]
-
-
-def _obs(seed: int, n: int = OBS) -> list[float]:
-    return np.random.default_rng(seed).uniform(0, 1, n).astype(np.float32).tolist()
-
-
-def _request(**changes: object) -> ActRequest:
-    base: dict[str, object] = dict(
-        env="toy", goal="red", observation=_obs(0),
-        others=[OtherAgent("a", _obs(1), goal_probs={"red": 0.2, "green": 0.3, "blue": 0.5}),
-                OtherAgent("b", _obs(2), history=[_obs(3), _obs(4), _obs(5)])],
-        sample=False)
-    base.update(changes)
-    return ActRequest(**base)  # type: ignore[arg-type]
 
 
 def _logp(store: PolicyStore, ref: str, x: list[float] | np.ndarray, head: str = "policy"
@@ -97,44 +85,7 @@ def test_pins_select_exact_versions(engine: Engine, toy_store: PolicyStore) -> N
     assert err.value.field == "versions"
 
 
-@pytest.mark.parametrize(
-    ("changes", "error", "field", "message"),
-    [
-        ({"env": "nowhere"}, NotFoundError, "env", "unknown environment 'nowhere'"),
-        ({"goal": "purple"}, InvalidRequestError, "goal", "unknown goal 'purple'"),
-        ({"observation": [0.0] * 17}, InvalidRequestError, "observation", "expected 18 values"),
-        ({"observation": [float("nan")] * 18}, InvalidRequestError, "observation", "NaN"),
-        ({"observation": ["x"] * 18}, InvalidRequestError, "observation", "list of numbers"),
-        ({"mode": "greedy"}, InvalidRequestError, "mode", "unknown mode 'greedy'"),
-        ({"alias": "nope"}, NotFoundError, "goal", "no version of toy/task/red under alias 'nope'"),
-        ({"alias": "Bad Alias"}, InvalidRequestError, "alias", "invalid alias"),
-        ({"others": [OtherAgent("a", _obs(1), goal="red"), OtherAgent("a", _obs(2), goal="red")]},
-         InvalidRequestError, "others[1].id", "duplicate id 'a'"),
-        ({"others": [OtherAgent(f"o{i}", _obs(i), goal="red") for i in range(17)]},
-         InvalidRequestError, "others", "at most 16"),
-        ({"others": [OtherAgent("a", _obs(1))]}, InvalidRequestError, "others[0]",
-         "exactly one of history, goal or goal_probs (got 0)"),
-        ({"others": [OtherAgent("a", _obs(1), goal="red", goal_probs={"red": 1.0})]},
-         InvalidRequestError, "others[0]", "(got 2)"),
-        ({"others": [OtherAgent("a", _obs(1), history=[_obs(2), _obs(3)])]},
-         InvalidRequestError, "others[0].history", "last 3 observations"),
-        ({"others": [OtherAgent("a", _obs(1), history=[_obs(2), _obs(3), _obs(4, 5)])]},
-         InvalidRequestError, "others[0].history[2]", "expected 18 values"),
-        ({"others": [OtherAgent("a", _obs(1), goal_probs={"red": 0.5, "green": 0.4})]},
-         InvalidRequestError, "others[0].goal_probs", "sum to 0.9"),
-        ({"others": [OtherAgent("a", _obs(1), goal_probs={"red": -0.5, "green": 1.5})]},
-         InvalidRequestError, "others[0].goal_probs", "≥ 0"),
-        ({"others": [OtherAgent("a", _obs(1), goal_probs={"mauve": 1.0})]},
-         InvalidRequestError, "others[0].goal_probs", "unknown goal 'mauve'"),
-        ({"others": [OtherAgent("a", _obs(1), goal="mauve")]},
-         InvalidRequestError, "others[0].goal", "unknown goal 'mauve'"),
-        ({"others": [OtherAgent("a", _obs(1, 4), goal="red")]},
-         InvalidRequestError, "others[0].observation", "expected 18 values"),
-        ({"versions": {"task": 0}}, InvalidRequestError, "versions.task", "version number"),
-        ({"versions": {"critic": 1}}, InvalidRequestError, "versions", "unknown key"),
-        ({"seed": -1, "sample": True}, InvalidRequestError, "seed", "non-negative"),
-    ],
-)
+@pytest.mark.parametrize(("changes", "error", "field", "message"), BAD_REQUESTS)
 def test_bad_requests_name_the_field(
     engine: Engine, changes: dict[str, object], error: type[Exception], field: str, message: str
 ) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import filecmp
 import shutil
 import subprocess
@@ -10,7 +9,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Coroutine, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,40 +27,12 @@ from service.errors import ServiceError
 from service.grpc import server as grpc_server
 from service.grpc.client import GrpcCallError, GrpcClient, StreamAgent
 from service.schema import ActRequest, ActResponse, OtherAgent
-from tests.service import test_engine as engine_tests
+from tests.service.helpers import BAD_REQUESTS, MAX_MESSAGE, ServerThread
+from tests.service.helpers import toy_obs as _obs
+from tests.service.helpers import toy_request as _request
 
 ROOT = Path(__file__).resolve().parents[2]
 GENERATED = ROOT / "service" / "grpc" / "_generated"
-MAX_MESSAGE = 64 * 1024
-_obs, _request = engine_tests._obs, engine_tests._request
-
-
-class ServerThread:
-    """A grpc.aio server from ``create_server`` on its own event loop in a background thread."""
-
-    def __init__(self, engine: Any, **options: Any) -> None:
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
-        self.thread.start()
-        self.server = self.run(grpc_server.create_server(engine, "127.0.0.1", 0,
-                                                         max_message_bytes=MAX_MESSAGE, **options))
-        self.run(grpc_server.start(self.server))
-        self.target = f"127.0.0.1:{grpc_server.bound_port(self.server)}"
-        self.stopped = False
-
-    def run(self, coro: Coroutine[Any, Any, Any], timeout: float = 20) -> Any:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
-
-    def stop(self, grace: float) -> None:
-        self.stopped = True
-        self.run(grpc_server.stop(self.server, grace))
-
-    def close(self) -> None:
-        if not self.stopped:
-            self.stop(0)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(5)
-        self.loop.close()
 
 
 @pytest.fixture
@@ -131,16 +102,7 @@ def test_act_batch_answers_in_order_and_names_a_bad_item(engine: Engine, client:
     assert err.value.field == "requests[1].goal"
 
 
-def _bad_cases() -> list[Any]:
-    """The engine test's bad requests, so both suites grow together."""
-    marks = [m for m in engine_tests.test_bad_requests_name_the_field.pytestmark  # type: ignore[attr-defined]
-             if m.name == "parametrize"]
-    cases = [c[0] for c in marks[0].args[1]]
-    assert len(cases) >= 20
-    return cases
-
-
-@pytest.mark.parametrize("changes", _bad_cases())
+@pytest.mark.parametrize("changes", [case[0] for case in BAD_REQUESTS])
 def test_bad_requests_give_the_engines_code_message_and_field(
     engine: Engine, client: GrpcClient, changes: dict[str, Any]
 ) -> None:

@@ -16,8 +16,7 @@ from service.engine import Engine
 from service.grpc._generated.coexist.v1 import registry_pb2 as pb
 from service.grpc._generated.coexist.v1 import registry_pb2_grpc as pb_grpc
 from service.grpc.client import GrpcCallError, GrpcClient
-from tests.service import test_engine as engine_tests
-from tests.service.test_grpc import ServerThread
+from tests.service.helpers import ServerThread, toy_obs, toy_request
 
 
 @pytest.fixture
@@ -99,7 +98,7 @@ def test_reads_match_the_store_and_alias_moves_compare_and_set(
 def test_inference_needs_an_infer_token_when_required(secured: tuple[Any, dict[str, str], str]) -> None:
     _, tokens, target = secured
     with GrpcClient(target, timeout=10) as anonymous, pytest.raises(GrpcCallError) as err:
-        anonymous.act_request(engine_tests._request())
+        anonymous.act_request(toy_request())
     assert err.value.code == grpc.StatusCode.UNAUTHENTICATED
     channel = grpc.insecure_channel(target)
     try:
@@ -115,6 +114,6 @@ def test_inference_needs_an_infer_token_when_required(secured: tuple[Any, dict[s
     finally:
         channel.close()
     with GrpcClient(target, token=tokens["infer"], timeout=10) as client:
-        assert len(client.act_request(engine_tests._request()).probs) == 5
+        assert len(client.act_request(toy_request()).probs) == 5
         with client.stream("toy", "red", sample=False) as episode:
-            assert len(episode.step(engine_tests._obs(0)).probs) == 5
+            assert len(episode.step(toy_obs(0)).probs) == 5

@@ -16,7 +16,6 @@ from typer.testing import CliRunner
 from policy_store.store import PolicyStore
 from service.cli import app
 from tests.policy_store.helpers import toy_spec, toy_weights
-from tests.service.test_serve import served  # noqa: F401 - the running-server fixture
 
 STEP = {"env": "toy", "goal": "red", "observation": [0.1] * 18, "sample": False}
 
@@ -35,8 +34,8 @@ def _wait_for(base: str, ref: str) -> float:
     return time.monotonic() - start
 
 
-def test_operator_tour(served: tuple, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: F811
-    _proc, base, _grpc_port, store = served
+def test_operator_tour(serve_process: tuple, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _proc, base, _grpc_port, store = serve_process
     assert isinstance(store, PolicyStore)
     cli = CliRunner()
     monkeypatch.setenv("COEXIST_DATABASE_URL", store.url)

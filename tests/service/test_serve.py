@@ -7,7 +7,6 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -42,35 +41,10 @@ def _request(**changes: object) -> ActRequest:
     return ActRequest(**base)  # type: ignore[arg-type]
 
 
-@pytest.fixture
-def served(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, int, PolicyStore]]:
-    url, root = f"sqlite:///{tmp_path / 's.sqlite'}", str(tmp_path / "art")
-    store = PolicyStore.open(url, root, check_schema=False)
-    store.upgrade()
-    populate(store)
-    port, grpc_port = free_port(), free_port()
-    env = {"COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root,
-           "COEXIST_RELOAD_INTERVAL_S": "0.2", "COEXIST_MAX_BATCH": "4000"}
-    proc = spawn_serve(port, grpc_port, env=env, extra=["--grace", "5"])
-    base = f"http://127.0.0.1:{port}"
-    try:
-        wait_ready(base, proc)
-    except RuntimeError:
-        proc.kill()
-        raise
-    try:
-        yield proc, base, grpc_port, store
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=10)
-        store.close()
-
-
 def test_serves_follows_an_alias_and_drains_on_sigterm(
-    served: tuple[subprocess.Popen[bytes], str, int, PolicyStore]
+    serve_process: tuple[subprocess.Popen[bytes], str, int, PolicyStore]
 ) -> None:
-    proc, base, grpc_port, store = served
+    proc, base, grpc_port, store = serve_process
     with GrpcClient(f"127.0.0.1:{grpc_port}") as grpc_client:
         over_grpc = grpc_client.act_request(_request())
     with RestClient(base) as client:

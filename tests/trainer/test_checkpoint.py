@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from policy_store.networks import paper_spec
-from tests.trainer.test_restart import RULE, SPEC, Coin
+from tests.trainer.helpers import RULE, SPEC, Coin
 from trainer.checkpoint import Checkpoint
 from trainer.ppo import PPOConfig, TrainResult, train, train_with_restarts
 from trainer.views import interaction_view, task_view

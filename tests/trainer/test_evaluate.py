@@ -5,19 +5,16 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from policy_store.artifacts import encode_safetensors
-from policy_store.networks import init_tensors, paper_spec, parse_spec
 from policy_store.store import PolicyStore
 from service.cli import app
 from service.process import free_port, spawn_serve, stop, wait_ready
-from trainer import envs
+from tests.trainer.helpers import register_random_particle
 from trainer.evaluate import (
     METHODS,
     Scenario,
@@ -30,35 +27,6 @@ from trainer.evaluate import (
 )
 
 GOALS = ("a0", "e4")
-
-
-def _register(store: PolicyStore, kind: str, goal: str, seed: int,
-              metadata: dict[str, object] | None = None) -> None:
-    shapes = envs.make("particle").spec().observation_shapes
-    view = {"task": "task", "joint": "task", "interaction": "interaction",
-            "goal_inference": "goal_inference"}[kind]
-    spec = paper_spec(kind, shapes[view], action_count=5, goal_count=35, conv=False, hidden=(16,))
-    tensors = init_tensors(parse_spec(spec), seed)
-    for name in tensors:  # larger weights: decisive, distinct policies (random init is near uniform)
-        tensors[name] = tensors[name] * 4.0
-    store.register("particle", kind, goal, encode_safetensors(tensors), spec, actor="t",
-                   aliases=["production"], metadata=metadata)
-
-
-@pytest.fixture
-def particle_store(tmp_path: Path) -> Iterator[PolicyStore]:
-    store = PolicyStore.open(f"sqlite:///{tmp_path / 'ev.sqlite'}", str(tmp_path / "art"), check_schema=False)
-    store.upgrade()
-    spec = envs.make("particle").spec()
-    store.register_environment(spec.name, {k: list(v) for k, v in spec.observation_shapes.items()},
-                               spec.action_count, spec.goals, spec.options, actor="t")
-    for i, goal in enumerate(GOALS):
-        _register(store, "task", goal, 10 + i)
-        _register(store, "interaction", goal, 20 + i)
-    _register(store, "goal_inference", "", 30)
-    _register(store, "joint", "a0+e4", 40)
-    yield store
-    store.close()
 
 
 SCENARIO = Scenario("particle", 2, (("a0", "e4"),), {"max_steps": 12})
@@ -136,7 +104,7 @@ def test_cli(particle_store: PolicyStore, tmp_path: Path, monkeypatch: pytest.Mo
 
 def _retrain(store: PolicyStore, goal: str, seed: int, options: dict[str, object]) -> None:
     """A new production task policy for ``goal`` that says it was trained with ``options``."""
-    _register(store, "task", goal, seed, metadata={"env_options": options})
+    register_random_particle(store, "task", goal, seed, metadata={"env_options": options})
 
 
 def test_episodes_are_played_in_the_world_the_task_policies_were_trained_in(

@@ -10,41 +10,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from policy_store.networks import paper_spec
 from policy_store.store import PolicyStore
+from tests.trainer.helpers import RULE, SMALL, SPEC, Coin
 from trainer.plan import InlineExecutor, PlanError, load_plan, parse_plan, run_plan
-from trainer.ppo import PPOConfig, RestartRule, train, train_with_restarts
+from trainer.ppo import RestartRule, train, train_with_restarts
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "trainer" / "plans" / "tiny.toml"
-SMALL = PPOConfig(rollout_steps=64, buffer_size=128, update_epochs=2, minibatch_size=32,
-                  entropy_anneal_steps=20)
-
-
-class Coin:
-    """One-step episodes: action 1 completes the task unless the seed given to reset is in
-    ``unlucky`` (there nothing completes), so which attempts fail is known in advance."""
-
-    observation_shape = (2,)
-    action_count = 2
-
-    def __init__(self, unlucky: set[int]) -> None:
-        self.unlucky = unlucky
-        self.lucky = True
-
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        if seed is not None:
-            self.lucky = seed not in self.unlucky
-        return np.array([1.0, 0.0], dtype=np.float32)
-
-    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        done = bool(action == 1 and self.lucky)
-        return (np.array([0.0, 1.0], dtype=np.float32), float(done), True, False,
-                {"completed": done})
-
-
-SPEC = paper_spec("task", (2,), action_count=2, hidden=(8, 8))
-RULE = RestartRule(by_episode=100, min_completion=0.2, window=50, attempts=3)
 
 
 def test_rule_settings_are_checked_by_name() -> None:

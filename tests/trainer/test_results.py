@@ -6,11 +6,10 @@ from pathlib import Path
 
 from policy_store.store import PolicyStore
 from policy_store.zoo import export_zoo
-from tests.trainer.test_evaluate import particle_store  # noqa: F401 - the random-weight particle store
 from trainer.results import generate
 
 
-def test_results_from_a_zoo(particle_store: PolicyStore, tmp_path: Path) -> None:  # noqa: F811
+def test_results_from_a_zoo(particle_store: PolicyStore, tmp_path: Path) -> None:
     export_zoo(particle_store, tmp_path / "zoo")
     out = tmp_path / "docs" / "results.md"
     out.parent.mkdir()

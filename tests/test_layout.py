@@ -1,0 +1,36 @@
+"""The tests' own layout: shared fixtures live in conftest.py files and shared code in helper
+modules, so no test module imports another test module or a conftest (pytest finds those)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+TESTS = Path(__file__).resolve().parent
+
+
+def _imports_of_test_modules(path: Path) -> list[str]:
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                 else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("tests"):
+            names += [f"{node.module}.{a.name}" for a in node.names]  # `from tests.x import test_y`
+        for name in names:
+            last = name.rsplit(".", 1)[-1]
+            if name.startswith("tests") and (last.startswith("test_") or last == "conftest"):
+                found.append(f"{path.name}:{node.lineno} imports {name}")
+    return found
+
+
+def test_no_test_module_imports_another_test_module_or_a_conftest() -> None:
+    problems = [p for path in sorted(TESTS.rglob("*.py")) for p in _imports_of_test_modules(path)]
+    assert problems == []
+
+
+def test_the_check_finds_such_imports(tmp_path: Path) -> None:
+    bad = tmp_path / "test_probe.py"
+    bad.write_text("from tests.trainer.test_restart import RULE\nfrom tests.service import test_engine\n"
+                   "import tests.conftest\nfrom tests.service.helpers import populate\n")
+    assert [p.split(" imports ")[1] for p in _imports_of_test_modules(bad)] == [
+        "tests.trainer.test_restart", "tests.service.test_engine", "tests.conftest"]
