@@ -66,6 +66,7 @@ fuzz: install
 
 lint: install
 	$(BIN)/ruff check policy_store service trainer tests benchmarks
+	$(BIN)/lint-imports
 	$(BIN)/mypy
 
 # Generated gRPC code is committed; this regenerates it byte for byte (tests/service/test_grpc.py

@@ -1,10 +1,16 @@
-"""The tests' own layout: shared fixtures live in conftest.py files and shared code in helper
-modules, so no test module imports another test module or a conftest (pytest finds those)."""
+"""The layout: the packages keep the import contracts of .importlinter (the product's layering),
+and in the tests shared fixtures live in conftest.py files and shared code in helper modules, so
+no test module imports another test module or a conftest (pytest finds those)."""
 
 from __future__ import annotations
 
 import ast
+import shutil
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 TESTS = Path(__file__).resolve().parent
 
@@ -34,3 +40,12 @@ def test_the_check_finds_such_imports(tmp_path: Path) -> None:
                    "import tests.conftest\nfrom tests.service.helpers import populate\n")
     assert [p.split(" imports ")[1] for p in _imports_of_test_modules(bad)] == [
         "tests.trainer.test_restart", "tests.service.test_engine", "tests.conftest"]
+
+
+def test_the_import_contracts_hold() -> None:
+    lint = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
+    if lint is None:
+        pytest.skip("import-linter (the dev extra) is not installed")
+    done = subprocess.run([lint], capture_output=True, text=True, cwd=TESTS.parent, timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert "Contracts: 4 kept, 0 broken." in done.stdout
