@@ -16,7 +16,7 @@ from policy_store.errors import InvalidInputError
 
 
 class PolicyKind(StrEnum):
-    """What a policy is for (DESIGN.md, "Training")."""
+    """What a policy is for (docs/training.md)."""
 
     TASK = "task"
     INTERACTION = "interaction"

@@ -1,6 +1,6 @@
 """Entropy-based blending of a task policy with interaction policies (the paper's §3.4, eqs. 5–9).
 
-Pure math on plain arrays; DESIGN.md, "The blending rule", fixes it exactly:
+Pure math on plain arrays; the rule, as docs/service.md ("The blending rule") states it:
 
 - ``w_t = 1 − H(π_t) / log|A|``                                  (eq. 8; the task weight)
 - ``u_{i,g} = p_i(g) · JSD(π_t, π_{i,g})``, the Jensen–Shannon *distance* with base-2 logs,

@@ -33,7 +33,7 @@ class OtherAgent:
 
 @dataclass(frozen=True)
 class ActRequest:
-    """One control step of one focal agent (DESIGN.md, "The per-step request")."""
+    """One control step of one focal agent (docs/service.md, "One step")."""
 
     env: str
     goal: str

@@ -1,7 +1,7 @@
 """The fast rollout path: a numpy forward of a network spec's tensors for one observation at a time.
 
-A batch-1 torch call costs ~25 µs on this machine, the same MLP in numpy ~5 µs (DESIGN.md,
-"Performance notes"); a rollout makes several such calls per env step (the learner's policy and
+At batch size 1 a numpy forward costs a fraction of a torch call (bench_train measures the
+rollouts); a rollout makes several such calls per env step (the learner's policy and
 critic, every frozen partner, the partner's critic for the impact reward), so they all go through
 :class:`FastNetwork`. The 3×3 convolution is an im2col gather (a precomputed index array into the
 zero-padded input) followed by one matmul, which is exactly what ``nn.Conv2d`` with ``same``

@@ -22,7 +22,7 @@ from policy_store.zoo import import_zoo
 from trainer.evaluate import METHODS, Scenario, evaluate, trained_world, write_report
 
 # Goal combinations per (environment, agents): agent_0 (the focal agent) first. Cooking's left room
-# cooks the first three recipes, its right room the other four (ENVIRONMENTS.md).
+# cooks the first three recipes, its right room the other four (docs/env-cooking.md).
 COMBINATIONS: dict[tuple[str, int], tuple[tuple[str, ...], ...]] = {
     ("cooking", 2): (("tomato_lettuce", "bread_carrot"), ("cucumber_onion", "bread_banana"),
                      ("apple_watermelon", "bread_pepper")),

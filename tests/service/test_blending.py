@@ -22,7 +22,7 @@ def _reference_jsd(p: list[float], q: list[float]) -> float:
 
 def _reference_blend(task: list[float], inter: list[list[list[float]]], gp: list[list[float]]
                      ) -> tuple[list[float], float]:
-    """The DESIGN.md rule with loops and math.log, for comparison."""
+    """The rule of docs/service.md ("The blending rule") with loops and math.log, for comparison."""
     a = len(task)
     h = -sum(p * math.log(p) for p in task if p > 0) / math.log(a)
     w_t = 1 - h

@@ -1,6 +1,6 @@
 """What every coexist environment offers beyond PettingZoo's ParallelEnv: goals and the three views.
 
-The framework needs three observation views of one world state (DESIGN.md, "The blending rule"):
+The framework needs three observation views of one world state (docs/service.md, "The blending rule"):
 
 - the *task* view: what an agent sees for its own task policy;
 - the *interaction* view: the focal agent paired with one given other agent, the input of the

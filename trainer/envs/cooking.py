@@ -1,6 +1,6 @@
 """The split kitchen of the paper's Fig. 4 as a PettingZoo parallel environment.
 
-A 9 × 7 kitchen (``ENVIRONMENTS.md``; user documentation in ``docs/env-cooking.md``): the focal
+A 9 × 7 kitchen (``docs/env-cooking.md``): the focal
 agent ``agent_0`` alone in the left room, up to three agents in the right room, the counter column
 x = 3 between them on which items can be handed over. Each agent cooks its own recipe (its goal):
 two ingredients chopped on a cutting board, both put on one plate from a dish rack, the plate
