@@ -141,21 +141,14 @@ def envs_register(
             _fail("name an installed environment, or pass --all or --from-json")
         for env_name in wanted:
             try:
-                env = builtin.make(env_name)
-                from trainer.env_check import views_match_spec
+                from trainer.env_check import registrable_spec
 
-                wrong = views_match_spec(env)  # the store never records a spec the env does not produce
-                if wrong:
-                    _fail(f"{env_name}: {wrong}; run `coexist env check {env_name}`")
-                decls.append(env.spec().as_dict())
+                decls.append(registrable_spec(env_name))
             except ModuleNotFoundError as exc:
                 message = missing_extra_message(exc)
                 _fail(f"{message}; or declare it with --from-json" if message else str(exc))
-            except (ValueError, ImportError) as exc:
+            except (ValueError, ImportError) as exc:  # unknown, or breaks the contract
                 _fail(str(exc))
-            except Exception as exc:  # a plugin's factory that raises
-                _fail(f"{env_name}: the environment's factory raised {type(exc).__name__}: {exc}; "
-                      f"run `coexist env check {env_name}`")
     with _store(database_url, artifact_root) as store:
         for d in decls:
             env = store.register_environment(

@@ -51,6 +51,10 @@ class Authenticator:
         self._refreshing: set[str] = set()
         self._lock = threading.Lock()
 
+    def _known(self, hit: tuple[Token, float, float] | None, now: float) -> bool:
+        """A cached token checked within ``outage_s``: answered without waiting on the store."""
+        return hit is not None and now - hit[2] <= self.outage_s
+
     @staticmethod
     def _secret(header: str | None) -> tuple[str, str] | None:
         """(secret, cache key) of a ``Bearer`` header value; None for anything else."""
@@ -69,7 +73,7 @@ class Authenticator:
         now = time.monotonic()
         if hit is not None and hit[1] > now:
             return hit[0]
-        if hit is not None and now - hit[2] <= self.outage_s:  # known, stale: ask again, not wait
+        if hit is not None and self._known(hit, now):  # stale: ask again, do not wait
             self._refresh_later(secret, key)
             return hit[0]
         return self._ask_store(secret, key, hit, cached)
@@ -80,7 +84,7 @@ class Authenticator:
         try:
             token = self.store.authenticate(secret)
         except StoreUnavailableError as exc:
-            if hit is not None and now - hit[2] <= self.outage_s:  # known: keeps working
+            if hit is not None and self._known(hit, now):  # known: keeps working
                 self._cache[key] = (hit[0], now + self.cache_s, hit[2])  # asked again in cache_s
                 return hit[0]
             raise from_store_error(exc) from None  # never seen (or too long ago): 503, retry
@@ -136,7 +140,7 @@ class Authenticator:
         if scope != "infer":  # registry routes always ask the store
             return False
         hit = self._cache.get(parsed[1])
-        return hit is not None and time.monotonic() - hit[2] <= self.outage_s
+        return self._known(hit, time.monotonic())
 
     def check(self, header: str | None, scope: str) -> Token | None:
         """The token of an ``Authorization`` header value if it grants ``scope``.

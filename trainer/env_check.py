@@ -33,6 +33,7 @@ import numpy as np
 
 from trainer import envs
 from trainer.envs.base import GI_HISTORY, VIEWS, EnvSpec
+from trainer.views import goals_for
 
 STEPS = 25
 
@@ -48,11 +49,6 @@ class Finding:
 
 class _Failed(Exception):
     """A check failed; its message says where and what was expected."""
-
-
-def _goals_for(env: Any, agent: str) -> tuple[str, ...]:
-    per_agent = getattr(env, "goals_for", None)
-    return tuple(per_agent(agent)) if callable(per_agent) else tuple(env.goals)
 
 
 def _episode(make: Callable[[], Any], seed: int, steps: int = STEPS) -> Iterator[tuple[Any, int]]:
@@ -220,7 +216,7 @@ class Checker:
         every = set(self.spec.goals)
         some = False
         for agent in self.env.possible_agents:
-            goals = _goals_for(self.env, agent)
+            goals = goals_for(self.env, agent)
             unknown = sorted(set(goals) - every)
             if unknown:
                 raise _Failed(f"goals_for({agent!r}) returns {unknown}, which are not goals of the spec")
@@ -231,13 +227,9 @@ class Checker:
     def _view_shapes(self) -> None:
         for env, t in _episode(self.make, seed=0):
             for key, value in _views(env, self.spec).items():
-                want = _declared(key, self.spec)
-                if value.shape != want:
-                    raise _Failed(f"{key} at step {t}: shape {value.shape}, expected {want} (the spec's)")
-                if value.dtype != np.float32:
-                    raise _Failed(f"{key} at step {t}: dtype {value.dtype}, expected float32")
-                if not np.isfinite(value).all():
-                    raise _Failed(f"{key} at step {t}: non-finite values")
+                problem = _view_problem(value, _declared(key, self.spec))
+                if problem:
+                    raise _Failed(f"{key} at step {t}: {problem}")
 
     def _deterministic(self) -> None:
         first = [_views(env, self.spec) for env, _ in _episode(self.make, seed=7)]
@@ -290,8 +282,8 @@ class Checker:
     def _reset_goals(self) -> None:
         agents = list(self.env.possible_agents)
         for i, agent in enumerate(agents):
-            for goal in _goals_for(self.env, agent):
-                goals = [goal if j == i else (_goals_for(self.env, a) or self.spec.goals)[0]
+            for goal in goals_for(self.env, agent):
+                goals = [goal if j == i else (goals_for(self.env, a) or self.spec.goals)[0]
                          for j, a in enumerate(agents)]
                 try:
                     _, infos = self.make().reset(seed=0, options={"goals": goals})
@@ -340,22 +332,46 @@ def check(name: str, options: dict[str, Any] | None = None) -> list[Finding]:
     return Checker(name, options).run()
 
 
-def views_match_spec(env: Any) -> str | None:
-    """Why ``env``'s views after a reset do not have its spec's shapes, or None when they do:
-    what registration checks, so that a store never records a spec the env does not produce."""
+def _view_problem(value: np.ndarray, want: tuple[int, ...]) -> str | None:
+    """What is wrong with one view against its declared shape, or None."""
+    if value.shape != want:
+        return f"shape {value.shape}, expected {want} (the spec's)"
+    if value.dtype != np.float32:
+        return f"dtype {value.dtype}, expected float32"
+    if not np.isfinite(value).all():
+        return "non-finite values"
+    return None
+
+
+class ContractError(ValueError):
+    """An environment whose spec the store must not record; the message says why."""
+
+
+def registrable_spec(name: str) -> dict[str, Any]:
+    """The spec of environment ``name`` as the store records it, once its views after a reset
+    are what the spec declares: a store never records a spec the env does not produce.
+    ContractError (pointing at `coexist env check`) for a plugin that raises, lacks a view or
+    produces other shapes; unknown names and missing extras raise as :func:`envs.make` does."""
+    hint = f"run `coexist env check {name}`"
+    try:
+        env = envs.make(name)
+    except (ValueError, ImportError):
+        raise
+    except Exception as exc:  # the plugin's own code
+        raise ContractError(f"{name}: the environment's factory raised {type(exc).__name__}: {exc}; "
+                            f"{hint}") from None
     try:
         spec = env.spec()
         env.reset(seed=0)
         views = _views(env, spec)
     except Exception as exc:  # a plugin that raises or lacks a view
-        return f"its views could not be read ({type(exc).__name__}: {exc})"
+        raise ContractError(f"{name}: its views could not be read ({type(exc).__name__}: {exc}); "
+                            f"{hint}") from None
     for key, value in views.items():
-        want = _declared(key, spec)
-        if value.shape != want:
-            return f"{key} has shape {value.shape}, but spec() declares {want}"
-        if value.dtype != np.float32:
-            return f"{key} is {value.dtype}, not float32"
-    return None
+        problem = _view_problem(value, _declared(key, spec))
+        if problem:
+            raise ContractError(f"{name}: {key}: {problem}; {hint}")
+    return dict(spec.as_dict())
 
 
-__all__ = ["Checker", "Finding", "check", "views_match_spec"]
+__all__ = ["Checker", "ContractError", "Finding", "check", "registrable_spec"]

@@ -167,8 +167,9 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
     try:  # a registered name, or module:factory (then the store knows it by its spec's name)
         env_name = envs.resolve(raw["env"])
         probe = envs.make(env_name)
-        env_goals, env_revision = tuple(probe.goals), probe.spec().revision
-        task_shape = tuple(probe.spec().observation_shapes["task"])
+        probe_spec = probe.spec()
+        env_goals, env_revision = tuple(probe.goals), probe_spec.revision
+        task_shape = tuple(probe_spec.observation_shapes["task"])
     except ValueError as exc:
         raise PlanError(f"{source}: env: {exc}") from None
     seeds = raw.get("seeds", [0])
@@ -478,20 +479,18 @@ def code_revision() -> str:
 def register_environment(store: Any, env_name: str, actor: str) -> None:
     """Declare the environment with its default interface, unless it is already declared."""
     from policy_store.errors import NotFoundError
-    from trainer import envs
 
     try:
         store.get_environment(env_name)
         return
     except NotFoundError:
         pass
-    from trainer.env_check import views_match_spec
+    from trainer.env_check import ContractError, registrable_spec
 
-    env = envs.make(env_name)
-    wrong = views_match_spec(env)  # the store never records a spec the env does not produce
-    if wrong:
-        raise PlanError(f"environment {env_name!r}: {wrong}; run `coexist env check {env_name}`")
-    spec = env.spec().as_dict()
+    try:
+        spec = registrable_spec(env_name)
+    except ContractError as exc:
+        raise PlanError(str(exc)) from None
     store.register_environment(spec["name"], spec["observation_shapes"], spec["action_count"],
                                spec["goals"], spec["options"], actor=actor)
 

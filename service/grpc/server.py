@@ -14,7 +14,6 @@ so that the loop (shared with REST under ``coexist serve``) keeps answering mean
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import hashlib
 import logging
 import struct
@@ -230,9 +229,10 @@ class InferenceServicer:
                  ) -> None:
         self.engine, self._executor, self.auth = engine, executor, auth
         self._calls = StoreCalls(engine, engine.settings.store_wait_s)  # store I/O off the loop
-        # Set just before the drain's grace ends: streams still open then end with UNAVAILABLE
-        # between two steps, rather than be cancelled by grpc (which logs a traceback for each).
-        self.closing = asyncio.Event()
+        # Just before the drain's grace ends, streams still open are cancelled by us and end with
+        # UNAVAILABLE, rather than by grpc (which logs a traceback for each).
+        self.streams: set[asyncio.Task[Any]] = set()
+        self.closing = False
 
     async def _authorize(self, context: grpc.aio.ServicerContext) -> None:
         """The infer scope, when the service requires a token for it (as REST's /v1/act)."""
@@ -271,17 +271,31 @@ class InferenceServicer:
     async def ActStream(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
         """One episode: read a step, answer it, until the caller closes its side."""
         await self._authorize(context)
-        closing = asyncio.ensure_future(self.closing.wait())
+        task = asyncio.current_task()
+        assert task is not None
+        self.streams.add(task)
         try:
-            await self._episode(context, closing)
+            await self._episode(context)
+        except asyncio.CancelledError:
+            if not self.closing:
+                raise
+            log.debug("ActStream ended by the server's shutdown")
+            await context.abort(grpc.StatusCode.UNAVAILABLE,
+                                "the server is shutting down: open a new stream (to another replica)")
         finally:
-            closing.cancel()
+            self.streams.discard(task)
 
-    async def _episode(self, context: grpc.aio.ServicerContext, closing: asyncio.Future[Any]) -> None:
+    def close_streams(self) -> None:
+        """End every open stream (each with UNAVAILABLE, between or during a step)."""
+        self.closing = True
+        for task in list(self.streams):
+            task.cancel()
+
+    async def _episode(self, context: grpc.aio.ServicerContext) -> None:
         episode: _Episode | None = None
         step = 0
         while True:
-            msg = await _next_step(context, closing)
+            msg = await context.read()
             if msg is grpc.aio.EOF:
                 return
             if isinstance(msg, _Malformed):
@@ -296,20 +310,6 @@ class InferenceServicer:
                 await _abort(context, type(exc)(f"steps[{step}]: {exc.message}", where))
             await context.write(answer)
             step += 1
-
-
-async def _next_step(context: grpc.aio.ServicerContext, closing: asyncio.Future[Any]) -> Any:
-    """The caller's next step, or an UNAVAILABLE end of the stream if the server closes first."""
-    read = asyncio.ensure_future(context.read())
-    await asyncio.wait({read, closing}, return_when=asyncio.FIRST_COMPLETED)
-    if read.done():
-        return read.result()
-    read.cancel()
-    with contextlib.suppress(asyncio.CancelledError):
-        await read
-    log.debug("ActStream ended by the server's shutdown")
-    await context.abort(grpc.StatusCode.UNAVAILABLE,
-                        "the server is shutting down: open a new stream (to another replica)")
 
 
 def _act_batch(engine: Engine, msg: Any) -> Any:
@@ -399,11 +399,11 @@ async def stop(server: grpc.aio.Server, grace: float) -> None:
     """Graceful stop: health NOT_SERVING first, then refuse new calls and let in-flight ones finish.
 
     Open ``ActStream`` episodes may go on stepping for most of ``grace``; those still open half a
-    second before it ends are closed between two steps with UNAVAILABLE ("open a new stream"),
-    so that grpc has nothing left to cancel."""
+    second before it ends are closed with UNAVAILABLE ("open a new stream"), so that grpc has
+    nothing left to cancel."""
     parts = _PARTS[server]
     await parts.health.enter_graceful_shutdown()
-    closer = asyncio.get_running_loop().call_later(max(0.0, grace - 0.5), parts.inference.closing.set)
+    closer = asyncio.get_running_loop().call_later(max(0.0, grace - 0.5), parts.inference.close_streams)
     try:
         await server.stop(grace)
     finally:

@@ -21,6 +21,7 @@ normal Docker host does not. The figures go to ``COEXIST_DEPLOY_FIGURES`` when i
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -95,6 +96,7 @@ def _haproxy_for_host(clone: Path, ports: dict[str, int]) -> None:
     (clone / "haproxy.host.cfg").write_text(cfg)
 
 
+@functools.cache
 def _observation() -> list[float]:
     from trainer import envs
 
@@ -102,7 +104,7 @@ def _observation() -> list[float]:
     size = 1
     for n in shape:
         size *= n
-    return [0.0] * size
+    return [0.0] * size  # built once: the loops below call it per request
 
 
 def _act(base: str, stack: Stack, timeout: float = 10) -> httpx.Response:

@@ -110,7 +110,8 @@ def test_registration_refuses_an_env_whose_views_do_not_match_its_spec(tmp_path:
     store = ["--database-url", f"sqlite:///{tmp_path}/s.sqlite", "--artifact-root", str(tmp_path / "a")]
     assert runner.invoke(app, ["store", "upgrade", *store[:2]]).exit_code == 0
     bad = runner.invoke(app, ["store", "envs", "register", f"{PLUGINS}:wrong_shape", *store])
-    assert bad.exit_code == 1 and "has shape (16,), but spec() declares (17,)" in bad.output
+    assert bad.exit_code == 1 and "task_observation('agent_0'): shape (16,), expected (17,)" in bad.output
+    assert "run `coexist env check" in bad.output
     listed = runner.invoke(app, ["store", "envs", *store, "--json"])
     assert json.loads(listed.output) == []  # nothing recorded
     for broken, says in (("raises", "factory raised RuntimeError: the simulator could not start"),

@@ -38,15 +38,14 @@ class UnknownEnvironmentError(ValueError):
 
 
 @lru_cache(maxsize=1)
-def _installed() -> dict[str, tuple[str, ...]]:
-    """name -> the distinct "module:factory" targets installed packages register for it."""
-    found: dict[str, list[str]] = {}
+def _installed() -> dict[str, dict[str, str]]:
+    """name -> {"module:factory": the distribution registering it}, for every installed plugin
+    (one entry per distinct target: the same target seen twice is one registration)."""
+    found: dict[str, dict[str, str]] = {}
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
-        targets = found.setdefault(ep.name, [])
-        label = f"{ep.value} (from {ep.dist.name if ep.dist else 'an unknown distribution'})"
-        if all(not t.startswith(f"{ep.value} ") for t in targets):
-            targets.append(label)
-    return {name: tuple(t) for name, t in found.items()}
+        found.setdefault(ep.name, {}).setdefault(
+            ep.value, ep.dist.name if ep.dist else "an unknown distribution")
+    return found
 
 
 def refresh() -> None:
@@ -78,10 +77,11 @@ def _target(name: str) -> str:
             f"unknown environment {name!r}; installed: {known} (a plugin registers one under the "
             f"entry point group {ENTRY_POINT_GROUP!r}, or name it as module:factory)")
     if len(targets) > 1:
+        claims = "; ".join(f"{target} (from {dist})" for target, dist in targets.items())
         raise UnknownEnvironmentError(
-            f"environment {name!r} is registered by more than one plugin: {'; '.join(targets)}; "
+            f"environment {name!r} is registered by more than one plugin: {claims}; "
             "uninstall one, or name the one you mean as module:factory")
-    return targets[0].split(" ", 1)[0]
+    return next(iter(targets))
 
 
 def factory(name: str) -> Any:
