@@ -14,9 +14,16 @@ run their own task policies (from the store, sampled, seeded). Methods:
   this process from the task views of every agent present, one LSTM state per agent and episode.
 
 Metrics per episode: completion of the focal agent and of the others, the focal agent's and the
-team's reward, and, for methods that infer goals, whether the most probable inferred goal was the
-true one, in 10 bins of normalised episode time. Per method they are averaged per seed and given
-with a 95% confidence interval over seeds (Student's t).
+team's reward, its length, the mean task weight w_t the service answered with, and, for methods
+that infer goals, whether the most probable inferred goal was the true one, in 10 bins of the
+episode's own normalised time (step t of an episode of T steps falls in bin ⌊10·t/T⌋, as the
+paper's Fig. 9 normalises "episodes of different lengths"). Per method they are averaged per seed
+and given with a 95% confidence interval over seeds (Student's t).
+
+The paper's protocol (§4: per training seed, 100 setups × 3 goal combinations, the others trained
+independently of the focal agent's helpers) is :func:`evaluate_training_seeds`: the focal agent's
+policies are those of training seed *s* (alias ``seed-<s>``, :func:`alias_training_seeds`), the
+others' task policies those of the next training seed.
 """
 
 from __future__ import annotations
@@ -31,12 +38,12 @@ from typing import Any
 
 import numpy as np
 
-from policy_store.entities import JOINT_GOAL_SEPARATOR
+from policy_store.entities import JOINT_GOAL_SEPARATOR, PolicyVersion
 from policy_store.errors import StoreError
 from policy_store.networks import parse_spec
 from policy_store.store import PolicyStore
 from service.schema import ActRequest, ActResponse, OtherAgent
-from trainer import envs
+from trainer import envs, stats
 from trainer.fast import FastNetwork, PolicyActor
 
 METHODS = ("entropy", "equal", "task", "perfect_gi", "joint")
@@ -126,6 +133,11 @@ class EpisodeResult:
     steps: int
     gi_hits: list[float] = field(default_factory=list)
     gi_counts: list[int] = field(default_factory=list)
+    mean_task_weight: float = math.nan
+    """The mean over the focal agent's steps of the w_t the service answered with (1 − the task
+    policy's normalised entropy under entropy blending; ½ under equal; 1 task only)."""
+    partner_seed: int | None = None
+    """The training seed of the others' task policies, when it is not ``seed``'s own."""
 
 
 Step = Callable[[list[ActRequest]], list[ActResponse]]
@@ -156,15 +168,17 @@ def over_grpc(target: str, token: str | None = None) -> Step:
 
 
 class _TaskPolicies:
-    """The others' task policies (and the joint learners), loaded once from the store."""
+    """The others' task policies (at ``partner_alias``) and the focal agent's joint learner or GPL
+    network (at ``alias``), loaded once from the store."""
 
-    def __init__(self, store: PolicyStore, env: str, alias: str) -> None:
-        self.store, self.env, self.alias = store, env, alias
+    def __init__(self, store: PolicyStore, env: str, alias: str, partner_alias: str) -> None:
+        self.store, self.env, self.alias, self.partner_alias = store, env, alias, partner_alias
         self._nets: dict[str, FastNetwork] = {}
         self._gpl: dict[str, Any] = {}
 
     def network(self, kind: str, goal: str) -> FastNetwork:
-        key = f"{self.env}/{kind}/{goal}:{self.alias}"
+        alias = self.partner_alias if kind == "task" else self.alias
+        key = f"{self.env}/{kind}/{goal}:{alias}"
         if key not in self._nets:
             loaded = self.store.load(key)
             self._nets[key] = FastNetwork(parse_spec(loaded.version.spec), loaded.tensors)
@@ -183,15 +197,19 @@ class _TaskPolicies:
 
 def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] = METHODS,
              episodes: int = 10, seeds: Sequence[int] = (0,), step: Step | None = None,
-             alias: str = "production", batch: int = 32,
+             alias: str = "production", batch: int = 32, partner_alias: str | None = None,
              progress: Callable[[str, int, int], None] | None = None) -> list[EpisodeResult]:
-    """Run ``episodes`` per combination per seed for each method; every episode's result."""
+    """Run ``episodes`` per combination per seed for each method; every episode's result.
+
+    The focal agent's policies are resolved at ``alias``; the others' task policies at
+    ``partner_alias`` (default: ``alias``).
+    """
     unknown = [m for m in methods if m not in KNOWN_METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; known: {', '.join(KNOWN_METHODS)}")
     step = step or in_process(store)
     scenario = trained_world(store, scenario, alias)
-    policies = _TaskPolicies(store, scenario.env, alias)
+    policies = _TaskPolicies(store, scenario.env, alias, partner_alias or alias)
     results: list[EpisodeResult] = []
     total = len(methods) * len(seeds) * len(scenario.combinations) * episodes
     done = 0
@@ -206,6 +224,68 @@ def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] =
                     done += count
                     if progress is not None:
                         progress(method, done, total)
+    return results
+
+
+SEED_ALIAS = "seed-{}"
+"""The alias :func:`alias_training_seeds` gives each training seed's version of a policy."""
+
+
+def alias_training_seeds(store: PolicyStore, env: str, *, plan: str | None = None,
+                         actor: str = "evaluate") -> list[int]:
+    """Point ``seed-<s>`` at each policy's newest version trained with seed *s*; the seeds found.
+
+    A plan with ``seeds = [0, …, 9]`` registers one version per seed of every policy (its seed in
+    ``metadata.seed``); the service resolves policies by alias, so evaluating seed *s* needs an
+    alias per seed. With ``plan``, only versions that plan trained count (``metadata.plan.name``).
+    Deprecated versions are passed over.
+    """
+    newest: dict[tuple[str, int], PolicyVersion] = {}
+    token = None
+    while True:
+        page = store.list_versions(env=env, include_deprecated=False, limit=500, page_token=token)
+        for v in page.items:
+            seed = v.metadata.get("seed")
+            made_by = (v.metadata.get("plan") or {}).get("name")
+            if not isinstance(seed, int) or (plan is not None and made_by != plan):
+                continue
+            newest[(v.policy.name, seed)] = v  # registration order: the last one is the newest
+        token = page.next_token
+        if token is None:
+            break
+    for (name, seed), v in sorted(newest.items()):
+        alias = SEED_ALIAS.format(seed)
+        if alias not in v.aliases:
+            store.set_alias(name, alias, v.number, actor=actor)
+    return sorted({seed for _, seed in newest})
+
+
+def evaluate_training_seeds(store: PolicyStore, scenario: Scenario, training_seeds: Sequence[int], *,
+                            methods: Sequence[str] = METHODS, setups: int = 100, batch: int = 100,
+                            partners: str | None = None,
+                            progress: Callable[[str, int, int], None] | None = None
+                            ) -> list[EpisodeResult]:
+    """The paper's protocol (§4): for each training seed *s*, ``setups`` episodes per goal
+    combination, the focal agent's policies (task, interaction, goal inference, joint, GPL) those
+    of seed *s* and the others' task policies those of the next seed in ``training_seeds``
+    (cyclically), so that the partners were not the ones the helpers and the GI model trained
+    beside. ``partners`` names an alias to take every seed's partners from instead (e.g. ``sb3``,
+    task policies trained by another method: ``trainer.independent``). Needs
+    :func:`alias_training_seeds` first. Each result's ``seed`` is its training seed.
+    """
+    seeds = list(training_seeds)
+    if len(seeds) < 2:
+        raise ValueError("partners from another training seed need at least two training seeds")
+    results: list[EpisodeResult] = []
+    for i, seed in enumerate(seeds):
+        partner = seeds[(i + 1) % len(seeds)]
+        found = evaluate(store, scenario, methods=methods, episodes=setups, seeds=(seed,),
+                         alias=SEED_ALIAS.format(seed),
+                         partner_alias=partners or SEED_ALIAS.format(partner), batch=batch,
+                         progress=progress)
+        for r in found:
+            r.partner_seed = None if partners else partner
+        results += found
     return results
 
 
@@ -246,8 +326,8 @@ def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed:
             answers = step([w.request(method, alias) for w in focal_live])
             for w, answer in zip(focal_live, answers, strict=True):
                 actions[id(w)] = answer.action
-                if method != "perfect_gi":  # told the goals: nothing inferred to score
-                    w.score_inference(answer)
+                # perfect_gi is told the goals: nothing inferred to score
+                w.record(answer, score_inference=method != "perfect_gi")
         for w in live:
             w.advance(actions.get(id(w)))
     return [w.result(method, seed) for w in worlds]
@@ -259,12 +339,11 @@ class _World:
     def __init__(self, env: Any, others: dict[str, PolicyActor], combo: tuple[str, ...], seed: int,
                  rng: np.random.Generator) -> None:
         self.env, self.others, self.combo, self.seed, self.rng = env, others, combo, seed, rng
-        self.max_steps = int(env.spec().options.get("max_steps", 400)) if hasattr(env, "spec") else 400
         self.t = 0
         self.rewards = {a: 0.0 for a in env.possible_agents}
         self.completed = {a: False for a in env.possible_agents}
-        self.gi_hits = [0.0] * TIME_BINS
-        self.gi_counts = [0] * TIME_BINS
+        self._gi: list[tuple[int, float, int]] = []  # (step, hits, guesses), binned at the end
+        self._task_weights: list[float] = []
 
     @property
     def running(self) -> bool:
@@ -299,15 +378,26 @@ class _World:
     def env_name(self) -> str:
         return str(self.env.spec().name)
 
-    def score_inference(self, answer: ActResponse) -> None:
-        if not answer.others or not answer.others[0].goal_probs:
+    def record(self, answer: ActResponse, *, score_inference: bool) -> None:
+        """Keep the answer's w_t and, with ``score_inference``, whether it guessed each goal."""
+        self._task_weights.append(float(answer.task_weight))
+        if not score_inference or not answer.others or not answer.others[0].goal_probs:
             return
-        bin_ = min(TIME_BINS - 1, int(TIME_BINS * self.t / max(1, self.max_steps)))
+        hits = 0.0
         for other in answer.others:
             truth = self.combo[int(other.id.split("_")[1])]
             guess = max(other.goal_probs, key=other.goal_probs.__getitem__)
-            self.gi_hits[bin_] += float(guess == truth)
-            self.gi_counts[bin_] += 1
+            hits += float(guess == truth)
+        self._gi.append((self.t, hits, len(answer.others)))
+
+    def gi_bins(self) -> tuple[list[float], list[int]]:
+        """Hits and guesses per tenth of this episode's own length (bin ⌊10·t/T⌋, T its steps)."""
+        hits, counts = [0.0] * TIME_BINS, [0] * TIME_BINS
+        for t, h, n in self._gi:
+            bin_ = min(TIME_BINS - 1, TIME_BINS * t // max(1, self.t))
+            hits[bin_] += h
+            counts[bin_] += n
+        return hits, counts
 
     def advance(self, focal_action: int | None) -> None:
         actions = {}
@@ -329,34 +419,21 @@ class _World:
 
     def result(self, method: str, seed: int) -> EpisodeResult:
         others = [a for a in self.env.possible_agents if a != FOCAL]
+        gi_hits, gi_counts = self.gi_bins()
         return EpisodeResult(
             method=method, seed=seed, combination=self.combo,
             focal_completed=self.completed[FOCAL],
             others_completed=float(np.mean([self.completed[a] for a in others])) if others else math.nan,
             focal_reward=self.rewards[FOCAL], team_reward=float(sum(self.rewards.values())),
-            steps=self.t, gi_hits=list(self.gi_hits), gi_counts=list(self.gi_counts))
+            steps=self.t, gi_hits=gi_hits, gi_counts=gi_counts,
+            mean_task_weight=float(np.mean(self._task_weights)) if self._task_weights else math.nan)
 
 
 # -- aggregation and reports -------------------------------------------------------------------
 
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
-        10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042}
-
-
-def _t95(dof: int) -> float:
-    if dof <= 0:
-        return math.nan
-    keys = sorted(k for k in _T95 if k <= dof)
-    return _T95[keys[-1]] if dof < 30 else 1.96
-
-
 def mean_ci(values: Sequence[float]) -> dict[str, float]:
     """Mean and the half-width of a 95% confidence interval (Student's t over the values)."""
-    x = np.asarray([v for v in values if not math.isnan(v)], dtype=np.float64)
-    if x.size == 0:
-        return {"mean": math.nan, "ci95": math.nan, "n": 0}
-    half = _t95(x.size - 1) * float(x.std(ddof=1)) / math.sqrt(x.size) if x.size > 1 else math.nan
-    return {"mean": float(x.mean()), "ci95": half, "n": int(x.size)}
+    return stats.mean_ci(values).to_dict()
 
 
 METRICS = ("focal_completed", "others_completed", "focal_reward", "team_reward")

@@ -100,22 +100,67 @@ def evaluate_command(
 
 
 def results_command(
-    zoo: Annotated[Path, typer.Option(help="A zoo directory (coexist store export).")] = Path("zoo"),
-    out: Annotated[Path, typer.Option(help="The Markdown report; figures go beside it.")
+    figure: Annotated[list[str] | None, typer.Option(
+        "--figure", help="Measure the scenarios this figure of the paper needs (7, 8, 9, 10, 11 or all; "
+        "repeatable) on the store, writing their figures files, then render. Without it, only render "
+        "docs/results.md from the figures files there are.")] = None,
+    database_url: Annotated[str | None, typer.Option(
+        envvar="COEXIST_DATABASE_URL", help="The store holding a plan's training seeds.")] = None,
+    artifact_root: Annotated[str | None, typer.Option(envvar="COEXIST_ARTIFACT_ROOT")] = None,
+    zoo: Annotated[Path | None, typer.Option(
+        help="Measure on this store export instead (imported into a scratch store).")] = None,
+    plan: Annotated[str | None, typer.Option(
+        help="Only versions this plan trained count as training seeds (e.g. particle).")] = None,
+    seeds: Annotated[str | None, typer.Option(
+        help="Training seeds to evaluate, comma-separated (default: every seed the store has).")] = None,
+    episodes_per_seed: Annotated[int, typer.Option(
+        help="Episodes per scenario per training seed per method (the paper: 100 setups × 3 "
+        "combinations).")] = 300,
+    figures_dir: Annotated[Path, typer.Option(help="Where the figures files are.")
+                           ] = Path("docs/figures/paper"),
+    out: Annotated[Path, typer.Option(help="The Markdown report; its charts go in results/ beside it.")
                    ] = Path("docs/results.md"),
-    episodes: Annotated[int, typer.Option(help="Episodes per combination per seed.")] = 20,
-    seeds: Annotated[str, typer.Option(help="Evaluation seeds.")] = "0,1,2,3,4",
-    env: Annotated[list[str] | None, typer.Option("--env", help="Only these environments.")] = None,
 ) -> None:
-    """Regenerate the paper's findings from a zoo (docs/results.md)."""
+    """The paper's experiments: measure a figure's scenarios (--figure), then render docs/results.md."""
+    import tempfile
+
     from policy_store.errors import StoreError
-    from trainer.results import generate
+    from policy_store.store import PolicyStore
+    from policy_store.zoo import import_zoo
+    from trainer import results as paper
 
     try:
-        findings = generate(zoo, out, episodes=episodes, seeds=tuple(int(s) for s in seeds.split(",")),
-                            environments=tuple(env) if env else None)
-    except (ValueError, StoreError) as exc:
+        keys: list[str] = []
+        for f in figure or []:
+            keys += [k for k in paper.figure_scenarios(f) if k not in keys]
+        seed_list = None if seeds is None else [int(s) for s in seeds.split(",") if s.strip()]
+        if episodes_per_seed < 1:
+            raise ValueError("--episodes-per-seed must be at least 1")
+        if keys:
+            with tempfile.TemporaryDirectory() as tmp:
+                if zoo is not None:
+                    store = PolicyStore.open(f"sqlite:///{tmp}/zoo.sqlite", f"{tmp}/artifacts",
+                                             check_schema=False)
+                    store.upgrade()
+                    import_zoo(store, zoo, actor="results")
+                else:
+                    store = PolicyStore.open(database_url, artifact_root)
+                try:
+                    import torch
+
+                    torch.set_num_threads(1)
+                    written = paper.measure(store, keys, figures_dir, plan=plan, seeds=seed_list,
+                                            episodes_per_seed=episodes_per_seed,
+                                            progress=lambda line: typer.echo(line, err=True))
+                finally:
+                    store.close()
+            if not written:
+                raise ValueError(f"the store can play none of {', '.join(keys)}: it needs their "
+                                 "environment's policies for two or more training seeds")
+        verdicts = paper.render(figures_dir, out)
+    except (ValueError, StoreError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    held = sum(f.holds is True for f in findings)
-    typer.echo(f"{held} of {len(findings)} findings reproduced; report in {out}")
+    held = sum(v.verdict == "reproduced" for v in verdicts)
+    measured = sum(v.verdict != "not measured" for v in verdicts)
+    typer.echo(f"{held} of {measured} measured claims reproduced ({len(verdicts)} claims); report in {out}")

@@ -1,310 +1,611 @@
-"""`coexist results`: the paper's findings re-measured on a zoo, written to one Markdown file.
+"""`coexist results`: the paper's experiments (§4) measured, and docs/results.md rendered from them.
 
-One command regenerates ``docs/results.md``: the zoo is imported into a temporary store, each
-environment it holds is evaluated in the paper's scenarios (cooking with 2, 3 and 4 agents,
-particle and foraging with 2 and 5) with every method whose policies exist, and each finding of
-the paper is checked against the measured figures and reported as measured — reproduced or not.
-Nothing here is tuned to the expected answer: the scenarios, seeds and episode counts are fixed
-below and written into the report.
+Two steps, each a command:
+
+- **measure** (``coexist results --figure N``): the scenarios figure N of the paper needs are
+  played with the paper's protocol (:func:`trainer.evaluate.evaluate_training_seeds`: per training
+  seed, 300 episodes — 100 setups × 3 goal combinations — the others' task policies from another
+  training seed) on a store holding a plan's training seeds. Each scenario's figures go to one
+  JSON file (``docs/figures/paper/<scenario>.json``): per method and training seed, the mean of
+  every metric, with the seeds, episode counts, commit, wall time and the training's CPU-hours.
+- **render** (``coexist results``): every claim of the paper (:data:`CLAIMS`) is tested on those
+  files — Welch's two-sample t-test or an equivalence test (TOST) over the per-training-seed
+  means (:mod:`trainer.stats`) — and docs/results.md is written with the paper's number, ours, p
+  and the verdict, and a chart per figure drawn like the paper's. A claim whose scenario has no
+  figures file is listed as not measured. Nothing in the report is typed by hand.
 """
 
 from __future__ import annotations
 
+import datetime as dt
+import json
 import math
-import tempfile
-from dataclasses import dataclass
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from policy_store.entities import JOINT_GOAL_SEPARATOR
+from policy_store.errors import StoreError
 from policy_store.store import PolicyStore
-from policy_store.zoo import import_zoo
-from trainer.evaluate import METHODS, Scenario, evaluate, trained_world, write_report
+from trainer import stats
+from trainer.evaluate import (
+    METRICS,
+    SEED_ALIAS,
+    TIME_BINS,
+    EpisodeResult,
+    Scenario,
+    alias_training_seeds,
+    evaluate_training_seeds,
+    trained_world,
+)
+from trainer.independent import PARTNER_ALIAS
 
-# Goal combinations per (environment, agents): agent_0 (the focal agent) first. Cooking's left room
-# cooks the first three recipes, its right room the other four (docs/env-cooking.md).
-COMBINATIONS: dict[tuple[str, int], tuple[tuple[str, ...], ...]] = {
-    ("cooking", 2): (("tomato_lettuce", "bread_carrot"), ("cucumber_onion", "bread_banana"),
-                     ("apple_watermelon", "bread_pepper")),
-    ("cooking", 3): (("tomato_lettuce", "bread_carrot", "bread_banana"),
-                     ("cucumber_onion", "bread_pepper", "bread_tomato")),
-    ("cooking", 4): (("tomato_lettuce", "bread_carrot", "bread_banana", "bread_pepper"),),
-    ("particle", 2): (("a0", "e4"), ("c2", "b1"), ("d3", "a4")),
-    ("particle", 5): (("b1", "c3", "d0", "a4", "e2"),),
-    ("foraging", 2): (("collect_food", "collect_food"),),
-    ("foraging", 5): (("collect_food",) * 5,),
-}
-
-
-JOINT_CLAIM = "blending beats the joint learner (team reward)"
-
-
-def _report_table(target: Path, base: Path) -> str:
-    """The tables of ``target/report.md`` (its title lines dropped), links made relative to ``base``."""
-    table = (target / "report.md").read_text().split("\n", 3)[3]
-    return table.replace("](", f"]({target.relative_to(base)}/")
+FORMAT = "coexist.results/1"
+EPISODES_PER_SEED = 300
+"""The paper's 100 environment setups × 3 task combinations per training seed (§4), spread evenly
+over a scenario's goal combinations."""
 
 
 @dataclass(frozen=True)
-class Finding:
-    """One claim of the paper and what was measured."""
+class ScenarioSpec:
+    """A scenario of the paper's evaluation: who is present and with which goals (agent_0 first)."""
 
-    claim: str
+    key: str
+    env: str
+    n_agents: int
+    combinations: tuple[tuple[str, ...], ...]
+    methods: tuple[str, ...] = ("entropy", "equal", "task", "perfect_gi", "joint")
+    env_options: dict[str, Any] = field(default_factory=dict)
+    partners: str | None = None
+    """The alias the others' task policies come from (None: the next training seed's)."""
+
+    def scenario(self) -> Scenario:
+        return Scenario(self.env, self.n_agents, self.combinations, dict(self.env_options))
+
+
+# Cooking's left room cooks the first three recipes, its right room the other four
+# (docs/env-cooking.md); the evaluation plays the interaction layout (one of each right-side
+# agent's ingredients reachable only from the left, §4). Particle's five scenarios with four
+# others are the paper's "5 scenarios" (§4); foraging has one goal, so one combination.
+SCENARIOS: dict[str, ScenarioSpec] = {s.key: s for s in (
+    ScenarioSpec("cooking-2", "cooking", 2, (("tomato_lettuce", "bread_carrot"),
+                                             ("cucumber_onion", "bread_banana"),
+                                             ("apple_watermelon", "bread_pepper")),
+                 env_options={"scenario": "interaction"}),
+    ScenarioSpec("cooking-4", "cooking", 4, (("tomato_lettuce", "bread_carrot", "bread_banana",
+                                              "bread_pepper"),), env_options={"scenario": "interaction"}),
+    ScenarioSpec("particle-2", "particle", 2, (("a0", "e4"), ("c2", "b1"), ("d3", "a4"))),
+    ScenarioSpec("particle-5", "particle", 5, (("b1", "c3", "d0", "a4", "e2"),
+                                               ("a0", "b2", "c4", "d1", "e3"),
+                                               ("e0", "d2", "c1", "b4", "a3"),
+                                               ("a2", "b0", "c3", "d4", "e1"),
+                                               ("c0", "a1", "e4", "b3", "d2"))),
+    ScenarioSpec("particle-2-sb3", "particle", 2, (("a0", "e4"), ("c2", "b1"), ("d3", "a4")),
+                 partners=PARTNER_ALIAS),
+    ScenarioSpec("foraging-2", "foraging", 2, (("collect_food",) * 2,)),
+    ScenarioSpec("foraging-5", "foraging", 5, (("collect_food",) * 5,),
+                 methods=("entropy", "equal", "task", "perfect_gi", "joint", "gpl")),
+)}
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One finding of the paper: method ``a`` against ``b`` on ``metric`` in a scenario."""
+
+    figure: str
     scenario: str
-    holds: bool | None
-    figures: str
-    verdict: str = ""
-    """yes / no — within noise / no — the opposite / not measured."""
+    text: str
+    a: str
+    b: str
+    metric: str
+    expected: str
+    """``greater`` (a > b), ``less`` (a < b) or ``equal`` (a ≈ b within ``margin``)."""
+    paper: str
+    """What the paper reports, in its own words and numbers."""
+    margin: float | None = None
+    """For ``equal``: the equivalence margin, absolute (completion) or, with ``relative``, a
+    fraction of |mean(b)|."""
+    relative: bool = False
 
 
-def _available(store: PolicyStore, env: str, combo: tuple[str, ...]) -> list[str]:
-    """The methods whose policies the store holds for this combination."""
-    names = {p.name for p in store.list_policies(env=env)}
-    need_task = all(f"{env}/task/{g}" in names for g in combo)
-    if not need_task:
-        return []
-    methods = ["task"]
-    others_ok = any(f"{env}/interaction/{g}" in names for g in combo[1:])
-    if others_ok and f"{env}/goal_inference" in names:
-        methods += ["entropy", "equal"]
-    if others_ok:
-        methods.append("perfect_gi")
-    if f"{env}/joint/{JOINT_GOAL_SEPARATOR.join(combo)}" in names:
-        methods.append("joint")
-    return [m for m in METHODS if m in methods]
+_OUTPERFORM = "Fig. 10 / §4.3: \"outperform the joint learning approach\""
 
 
-def _stat(summary: dict[str, Any], method: str, metric: str) -> tuple[float, float]:
-    s = summary.get(method, {}).get(metric)
-    return (math.nan, math.nan) if s is None else (s["mean"], s["ci95"])
+def _claims() -> tuple[Claim, ...]:
+    out: list[Claim] = []
+    for env, scen in (("cooking", "cooking-2"), ("particle", "particle-2"), ("particle", "particle-2-sb3")):
+        out += [
+            Claim("7", scen, "entropy blending completes the focal task more often than the joint learner",
+                  "entropy", "joint", "focal_completed", "greater",
+                  "Fig. 7: blending outperforms the joint learner for the individual agent"
+                  + (" (cooking)" if env == "cooking" else " (particle: \"similar trends\")")),
+            Claim("7", scen, "entropy blending raises the other's completion above the joint learner's",
+                  "entropy", "joint", "others_completed", "greater",
+                  "Fig. 7: … and for the team" + (", joint \"much worse\"" if env == "cooking" else "")),
+            Claim("7", scen, "the focal agent completes as often as with its task policy alone "
+                  "(within 5 points)", "entropy", "task", "focal_completed", "equal",
+                  "Fig. 7: \"close to an ego agent, indicated by the red line\"", margin=0.05),
+        ]
+    out += [
+        Claim("8", "cooking-2", "entropy blending beats the joint learner on team reward",
+              "entropy", "joint", "team_reward", "greater", "Fig. 8 / §4.1: significant, p = 0.0"),
+        Claim("8", "cooking-2", "perfect goal inference beats inferred goals on team reward",
+              "perfect_gi", "entropy", "team_reward", "greater", "Fig. 8 / §4.2: significant, p = 0.02"),
+        Claim("8", "particle-2", "perfect goal inference and inferred goals tie on team reward "
+              "(within 1%)", "perfect_gi", "entropy", "team_reward", "equal",
+              "Fig. 8 / §4.2: \"only a small 0.08% improvement\"", margin=0.01, relative=True),
+        Claim("8", "particle-2", "the joint learner and entropy blending tie on team reward (within 1%)",
+              "joint", "entropy", "team_reward", "equal",
+              "Fig. 8 / §4.2: \"only a small 0.08% improvement\"", margin=0.01, relative=True),
+        Claim("10", "cooking-4", "entropy blending beats the joint learner on team reward, 4 agents",
+              "entropy", "joint", "team_reward", "greater", _OUTPERFORM),
+        Claim("10", "particle-5", "entropy blending beats the joint learner on team reward, 5 agents",
+              "entropy", "joint", "team_reward", "greater", _OUTPERFORM),
+        Claim("10", "foraging-5", "GPL beats entropy blending on team reward, 5 agents",
+              "gpl", "entropy", "team_reward", "greater", "Fig. 10 / §4.3: significant, p = 0.0"),
+        Claim("10", "foraging-5", "the joint learner beats entropy blending on team reward, 5 agents",
+              "joint", "entropy", "team_reward", "greater", "Fig. 10 / §4.3: significant, p = 0.0"),
+        Claim("10", "foraging-5", "entropy blending is slower than the task policy alone (steps)",
+              "entropy", "task", "steps", "greater",
+              "§4.3: \"the increased entropy caused slower execution times\""),
+    ]
+    for scen in ("cooking-2", "particle-2"):
+        out.append(Claim("11", scen, "entropy weighting beats equal weighting on team reward",
+                         "entropy", "equal", "team_reward", "greater",
+                         "Fig. 11 / §4.4: \"a performance difference\" in cooking and particle"))
+    out.append(Claim("11", "foraging-2", "entropy and equal weighting tie on team reward (within 5%)",
+                     "entropy", "equal", "team_reward", "equal",
+                     "Fig. 11 / §4.4: the difference is shown in cooking and particle only",
+                     margin=0.05, relative=True))
+    for scen in ("cooking-2", "particle-2"):
+        out.append(Claim("9", scen, "goal-inference accuracy is higher at 50–60% of the episode than "
+                         "in its first tenth", "gi_bin_5", "gi_bin_0", "gi", "greater",
+                         "Fig. 9: \"lowest [at the start] and then increases … until about 60%\""))
+    return tuple(out)
 
 
-def _findings(env: str, agents: int, summary: dict[str, Any], goal_count: int) -> list[Finding]:
-    name = f"{env}, {agents} agents"
-    out = []
+CLAIMS = tuple(sorted(_claims(), key=lambda c: int(c.figure)))
+FIGURES: dict[str, tuple[str, ...]] = {}
+for _c in CLAIMS:
+    FIGURES.setdefault(_c.figure, ())
+    if _c.scenario not in FIGURES[_c.figure]:
+        FIGURES[_c.figure] += (_c.scenario,)
+FIGURE_TITLES = {
+    "7": "Completion rate, one other agent (entropy blending, joint learner, task only)",
+    "8": "Reward with task uncertainty, one other agent (entropy, joint, perfect goal inference)",
+    "9": "Goal-inference accuracy over normalised episode time",
+    "10": "Scaling: 4 agents in cooking, 5 in particle and LBF (entropy, joint, perfect GI, GPL)",
+    "11": "Entropy-based against equal weighting",
+}
 
-    def cmp(claim: str, a: str, b: str, metric: str) -> None:
-        """``a`` beats ``b``: by more than the two intervals combined (about 95% confidence)."""
-        (ma, ca), (mb, cb) = _stat(summary, a, metric), _stat(summary, b, metric)
-        if math.isnan(ma) or math.isnan(mb):
-            out.append(Finding(claim, name, None, "policies missing", "not measured"))
-            return
-        margin = math.hypot(0.0 if math.isnan(ca) else ca, 0.0 if math.isnan(cb) else cb)
-        diff = ma - mb
-        verdict = "yes" if diff > margin else "no — within noise" if diff >= -margin else "no — the opposite"
-        out.append(Finding(claim, name, diff > margin,
-                           f"{a} {ma:.2f} ± {ca:.2f} vs {b} {mb:.2f} ± {cb:.2f}", verdict))
 
-    def close(claim: str, a: str, b: str, metric: str, tolerance: float | None) -> None:
-        """``a`` and ``b`` agree: within ``tolerance`` (None: within their intervals)."""
-        (ma, ca), (mb, cb) = _stat(summary, a, metric), _stat(summary, b, metric)
-        if math.isnan(ma) or math.isnan(mb):
-            out.append(Finding(claim, name, None, "policies missing", "not measured"))
-            return
-        bound = tolerance if tolerance is not None else math.hypot(
-            0.0 if math.isnan(ca) else ca, 0.0 if math.isnan(cb) else cb)
-        holds = abs(ma - mb) <= bound
-        out.append(Finding(claim, name, holds, f"{a} {ma:.2f} ± {ca:.2f} vs {b} {mb:.2f} ± {cb:.2f}",
-                           "yes" if holds else "no"))
+# -- measuring ----------------------------------------------------------------------------------
 
-    if env in ("cooking", "particle"):
-        cmp("entropy blending raises the others' completion over task only", "entropy", "task",
-            "others_completed")
-        cmp("entropy blending raises the team reward over task only", "entropy", "task", "team_reward")
-        close("the focal agent's completion stays within 5 points of task only", "entropy", "task",
-              "focal_completed", 0.05)
-        cmp("entropy weighting beats equal weighting (team reward)", "entropy", "equal", "team_reward")
-    if env == "foraging":
-        close("entropy and equal weighting tie (team reward)", "entropy", "equal", "team_reward", None)
-    if env == "cooking":
-        cmp(JOINT_CLAIM, "entropy", "joint", "team_reward")
-    curve = summary.get("entropy", {}).get("gi_accuracy_by_time")
-    if curve and goal_count > 1:  # with one goal there is nothing to infer
-        points = [c for c in curve if c is not None]
-        rises = len(points) >= 2 and points[-1] > points[0]
-        out.append(Finding("goal-inference accuracy rises over the episode", name, rises,
-                           f"first bin {points[0]:.2f} → last bin {points[-1]:.2f} "
-                           f"(chance {1 / goal_count:.2f})" if points else "–",
-                           "yes" if rises else "no"))
+
+def available_methods(store: PolicyStore, spec: ScenarioSpec,
+                      seeds: Sequence[int]) -> tuple[list[str], dict[str, str]]:
+    """The methods of ``spec`` whose policies every training seed has; why each other one is not."""
+    env = spec.env
+
+    def has(kind: str, goal: str, seed: int) -> bool:
+        name = f"{env}/{kind}/{goal}" if goal else f"{env}/{kind}"
+        try:
+            store.resolve(name, SEED_ALIAS.format(seed))
+            return True
+        except StoreError:
+            return False
+
+    goals = sorted({g for c in spec.combinations for g in c})
+    others = sorted({g for c in spec.combinations for g in c[1:]})
+    need: dict[str, list[tuple[str, str]]] = {
+        "task": [("task", g) for g in goals],
+        "perfect_gi": [("task", g) for g in goals] + [("interaction", g) for g in others],
+    }
+    need["entropy"] = need["perfect_gi"] + [("goal_inference", "")]
+    need["equal"] = need["entropy"]
+    need["joint"] = [("task", g) for g in goals] + [
+        ("joint", JOINT_GOAL_SEPARATOR.join(c)) for c in spec.combinations]
+    need["gpl"] = [("task", g) for g in goals] + [("gpl", c[0]) for c in spec.combinations]
+    if spec.partners is not None:  # the others' task policies, from another method
+        absent = []
+        for g in others:
+            try:
+                store.resolve(f"{env}/task/{g}", spec.partners)
+            except StoreError:
+                absent.append(g)
+        if absent:
+            why = (f"{env}/task/{absent[0]} has no version aliased {spec.partners!r} (the independent "
+                   "partners: python -m trainer.independent)")
+            return [], {m: why for m in spec.methods}
+    methods, missing = [], {}
+    for method in spec.methods:
+        lacking = [(k, g, s) for k, g in need[method] for s in seeds if not has(k, g, s)]
+        if lacking:
+            k, g, s = lacking[0]
+            seeds_lacking = sorted({s for _, _, s in lacking})
+            missing[method] = (f"{env}/{k}{'/' + g if g else ''} has no version of training seed {s} "
+                               f"({len(seeds_lacking)} of {len(seeds)} seeds lack a policy it needs)")
+        else:
+            methods.append(method)
+    return methods, missing
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).parent)
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str | None) -> dict[str, Any]:
+    """CPU-hours of the training seeds' versions (every restart attempt and calibration counted),
+    from their metadata: each job ran on one core."""
+    total, versions = 0.0, 0
+    by_kind: dict[str, float] = {}
+    for policy in store.list_policies(env=env):
+        for seed in seeds:
+            try:
+                v = store.resolve(policy.name, SEED_ALIAS.format(seed))
+            except StoreError:
+                continue
+            meta = v.metadata
+            if plan is not None and (meta.get("plan") or {}).get("name") != plan:
+                continue
+            cost = meta.get("training_cost") or meta.get("summary") or {}
+            wall = float(cost.get("wall_time_s") or 0.0)
+            wall += float((meta.get("critic_calibration") or {}).get("wall_time_s") or 0.0)
+            total += wall
+            versions += 1
+            kind = policy.kind.value
+            by_kind[kind] = by_kind.get(kind, 0.0) + wall
+    return {"cpu_hours": round(total / 3600, 3), "versions": versions,
+            "cpu_hours_by_kind": {k: round(v / 3600, 3) for k, v in sorted(by_kind.items())}}
+
+
+def _per_seed(results: Sequence[EpisodeResult], seeds: Sequence[int]) -> dict[str, Any]:
+    """One method's episodes reduced to per-training-seed means (what every test runs on)."""
+    def mean(values: list[float]) -> float:
+        kept = [v for v in values if not math.isnan(v)]
+        return float(np.mean(kept)) if kept else math.nan
+
+    out: dict[str, Any] = {"episodes": len(results), "per_seed": {}}
+    for metric in (*METRICS, "steps", "mean_task_weight"):
+        out["per_seed"][metric] = [mean([float(getattr(r, metric)) for r in results if r.seed == s])
+                                   for s in seeds]
+    hits = [np.sum([r.gi_hits for r in results if r.seed == s], axis=0).tolist() for s in seeds]
+    counts = [np.sum([r.gi_counts for r in results if r.seed == s], axis=0).tolist() for s in seeds]
+    if any(sum(c) for c in counts):
+        out["gi_hits_per_seed"], out["gi_counts_per_seed"] = hits, counts
     return out
 
 
-def _training_seeds(store: PolicyStore, env: str) -> int:
-    seeds = {v.metadata.get("seed") for v in store.list_versions(env=env, limit=1000).items}
-    return len({s for s in seeds if s is not None}) or 0
+def _speed_link(results: Sequence[EpisodeResult]) -> dict[str, Any] | None:
+    """§4.3's link between the task policy's entropy and slower execution, over entropy-blending
+    episodes: Spearman's ρ between an episode's mean normalised task-policy entropy (1 − w_t) and
+    its length."""
+    from scipy import stats as sps
+
+    mine = [r for r in results if r.method == "entropy" and not math.isnan(r.mean_task_weight)]
+    if len(mine) < 3:
+        return None
+    entropy = [1.0 - r.mean_task_weight for r in mine]
+    steps = [r.steps for r in mine]
+    if len(set(entropy)) < 2 or len(set(steps)) < 2:  # no rank correlation is defined
+        rho_value, p_value = math.nan, math.nan
+    else:
+        rho = sps.spearmanr(entropy, steps)
+        rho_value, p_value = float(rho.statistic), float(rho.pvalue)
+    return {"test": "spearman", "rho": rho_value, "p": p_value, "n": len(mine),
+            "mean_entropy": float(np.mean(entropy)), "mean_steps": float(np.mean(steps))}
 
 
-# -- GPL (issue #9): foraging with 5 agents, GPL beside the blending framework -------------------
-# Self-contained: generate() calls gpl_section() once and adds what it returns; nothing above uses it.
-
-GPL_SCENARIO = ("foraging", 5)
-GPL_BESIDE = ("entropy", "equal", "task", "joint")
-"""The methods GPL is compared with, each only if the zoo has its policies."""
-
-
-def _gpl_cost_rows(store: PolicyStore, env: str, combo: tuple[str, ...]) -> list[str]:
-    """Training-cost rows (wall time, env steps, episodes) from the versions' own metadata."""
-
-    def latest(kind: str, goal: str | None) -> Any:
-        """The version evaluated: the one ``production`` points at (None if there is none)."""
-        from policy_store.errors import NotFoundError
-
-        try:
-            ref = f"{env}/{kind}/{goal}:production" if goal else f"{env}/{kind}:production"
-            return store.get_version(ref)
-        except NotFoundError:
-            return None
-
-    def cell(value: Any, fmt: str) -> str:
-        return "–" if value is None else format(value, fmt)
-
-    rows = []
-    blend_wall = 0.0
-    blend_steps = 0
-    for label, kind, goal in (("task policy", "task", combo[0]),
-                              ("interaction policy", "interaction", combo[0]),
-                              ("goal-inference model (fit only; its recording is not timed)",
-                               "goal_inference", None)):
-        v = latest(kind, goal)
-        if v is None:
-            continue
-        summary = v.metadata.get("summary", {})
-        wall, steps = summary.get("wall_time_s"), summary.get("env_steps")
-        episodes = summary.get("episodes", v.metadata.get("budget", {}).get("episodes"))
-        blend_wall += float(wall or 0.0)
-        blend_steps += int(steps or 0)
-        rows.append(f"| blending: {label} | {v.ref} | {cell(wall, ',.0f')} | {cell(steps, ',')} | "
-                    f"{cell(episodes, ',')} |")
-    rows.append(f"| **blending framework, all of it** | — | **{blend_wall:,.0f}** | **{blend_steps:,}** "
-                "| — |")
-    for label, kind, goal in (("joint learner, this team", "joint", JOINT_GOAL_SEPARATOR.join(combo)),
-                              ("**GPL**", "gpl", combo[0])):
-        v = latest(kind, goal)
-        if v is None:
-            continue
-        cost = v.metadata.get("training_cost") or v.metadata.get("summary", {})
-        rows.append(f"| {label} | {v.ref} | {cell(cost.get('wall_time_s'), ',.0f')} | "
-                    f"{cell(cost.get('env_steps'), ',')} | {cell(cost.get('episodes'), ',')} |")
-    return rows
-
-
-def gpl_section(store: PolicyStore, figures_dir: Path, out_dir: Path, *, episodes: int,
-                seeds: tuple[int, ...]) -> tuple[str, list[Finding]]:
-    """The "GPL" part of docs/results.md: GPL beside blending, the joint learner and task only on
-    foraging with 5 agents (CIs over evaluation seeds), and the training cost of each."""
-    env, agents = GPL_SCENARIO
-    heading = f"## GPL: graph-based policy learning on {env}, {agents} agents\n\n"
-    combo = COMBINATIONS[GPL_SCENARIO][0]
+def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str | None = None,
+            episodes_per_seed: int = EPISODES_PER_SEED, seeds: Sequence[int] | None = None,
+            progress: Callable[[str], None] | None = None) -> dict[str, Path]:
+    """Play each scenario in ``keys`` whose environment ``store`` holds, with the paper's protocol;
+    one figures file each in ``out_dir``. Returns the files written (scenarios the store cannot
+    play are passed over; an empty result means nothing could be measured)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
     present = {e.name for e in store.list_environments()}
-    names = {p.name for p in store.list_policies(env=env)} if env in present else set()
-    if f"{env}/gpl/{combo[0]}" not in names:
-        return heading + "Not evaluated: the zoo has no GPL policy.\n", []
-    beside = [m for m in _available(store, env, combo) if m in GPL_BESIDE]
-    methods = ["gpl", *beside]
-    scenario = trained_world(store, Scenario(env, agents, (combo,)))
-    results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
-    target = figures_dir / f"{env}-{agents}-gpl"
-    summary = write_report(target, scenario, results, title=f"{env}, {agents} agents: GPL")
-    name = f"{env}, {agents} agents"
-    findings = []
-    for ahead, claim in (("gpl", "GPL is ahead of entropy blending (team reward)"),
-                         ("joint", "the joint learner is ahead of entropy blending (team reward)")):
-        if ahead not in summary or "entropy" not in summary:
+    written: dict[str, Path] = {}
+    aliased: dict[str, list[int]] = {}
+    for key in keys:
+        spec = SCENARIOS[key]
+        if spec.env not in present:
             continue
-        (ma, ca), (mb, cb) = _stat(summary, ahead, "team_reward"), _stat(summary, "entropy", "team_reward")
-        margin = math.hypot(0.0 if math.isnan(ca) else ca, 0.0 if math.isnan(cb) else cb)
-        diff = ma - mb
-        verdict = "yes" if diff > margin else "no — within noise" if diff >= -margin else "no — the opposite"
-        findings.append(Finding(claim, name, diff > margin,
-                                f"{ahead} {ma:.2f} ± {ca:.2f} vs entropy {mb:.2f} ± {cb:.2f}", verdict))
-    gpl_version = store.get_version(f"{env}/gpl/{combo[0]}:production")
-    cost = gpl_version.metadata.get("training_cost", {})
-    text = (heading
-            + "The paper (Fig. 10) finds GPL and the joint learner ahead of entropy blending in foraging "
-              "with 5 agents. GPL (`trainer/gpl.py`) was trained with at most "
-              f"{cost.get('max_agents_in_training', '?')} agents present (on average "
-              f"{cost.get('mean_agents_present', '?')}), teammates entering and leaving, and acts here "
-              f"for agent_0 among {agents}; the others run their task policies. Training seeds: "
-              f"{_training_seeds(store, env)}; "
-              f"evaluation seeds: {len(seeds)}; {episodes} episodes per seed.\n\n"
-            + _report_table(target, out_dir)
-            + "\n### Training cost\n\n"
-              "From each version's metadata (wall time on this shared 2-core machine, so indicative). "
-              "Blending needs one task and one interaction policy per goal and one goal-inference model "
-              "for any team; the joint learner is retrained per goal combination; GPL is one network "
-              "for any team but must be retrained when the teammates' policies change.\n\n"
-              "| what | version | wall time (s) | env steps | episodes |\n|---|---|---|---|---|\n"
-            + "\n".join(_gpl_cost_rows(store, env, combo)) + "\n")
-    return text, findings
+        if spec.env not in aliased:
+            aliased[spec.env] = alias_training_seeds(store, spec.env, plan=plan)
+        found = aliased[spec.env]
+        use = [s for s in (seeds if seeds is not None else found) if s in found]
+        if len(use) < 2:
+            if progress:
+                progress(f"{key}: {len(use)} training seed(s) in the store; the protocol needs two or more")
+            continue
+        methods, missing = available_methods(store, spec, use)
+        if not methods:
+            continue
+        per_combo = max(1, episodes_per_seed // len(spec.combinations))
+        scenario = trained_world(store, spec.scenario(), SEED_ALIAS.format(use[0]))
+        t0 = time.perf_counter()
+        results = evaluate_training_seeds(store, scenario, use, methods=methods, setups=per_combo,
+                                          partners=spec.partners)
+        wall = time.perf_counter() - t0
+        payload = {
+            "format": FORMAT, "scenario": key, "env": spec.env, "n_agents": spec.n_agents,
+            "combinations": [list(c) for c in spec.combinations], "env_options": scenario.env_options,
+            "training_seeds": list(use),
+            "partners": (f"the task policies aliased {spec.partners!r}" if spec.partners
+                         else "the task policies of the next training seed"),
+            "episodes_per_seed_per_combination": per_combo, "plan": plan,
+            "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": _commit(),
+            "wall_time_s": round(wall, 1), "episodes": len(results),
+            "episodes_per_s": round(len(results) / wall, 1) if wall > 0 else None,
+            "training": training_cost(store, spec.env, use, plan),
+            "methods": {m: _per_seed([r for r in results if r.method == m], use) for m in methods},
+            "missing_methods": missing,
+        }
+        link = _speed_link(results)
+        if link is not None:
+            payload["entropy_and_steps"] = link
+        path = out_dir / f"{key}.json"
+        path.write_text(json.dumps(payload, indent=1) + "\n")
+        written[key] = path
+        if progress:
+            progress(f"{key}: {len(results)} episodes in {wall:.0f} s → {path}")
+    return written
 
 
-def generate(zoo: Path, out: Path, *, episodes: int = 20, seeds: tuple[int, ...] = (0, 1, 2, 3, 4),
-             environments: tuple[str, ...] | None = None) -> list[Finding]:
-    """Evaluate the zoo and write ``out`` (Markdown) with its figures beside it; the findings."""
-    figures_dir = out.parent / "results"
-    findings: list[Finding] = []
-    sections: list[str] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        store = PolicyStore.open(f"sqlite:///{tmp}/zoo.sqlite", f"{tmp}/artifacts", check_schema=False)
-        store.upgrade()
-        import_zoo(store, zoo, actor="results")
-        present = {e.name for e in store.list_environments()}
-        for (env, agents), combos in COMBINATIONS.items():
-            if env not in present or (environments and env not in environments):
+# -- testing and rendering ----------------------------------------------------------------------
+
+
+@dataclass
+class Verdict:
+    """A claim, tested."""
+
+    claim: Claim
+    verdict: str
+    a: dict[str, Any] | None = None
+    b: dict[str, Any] | None = None
+    test: dict[str, Any] | None = None
+    why: str = ""
+    episodes: int = 0
+    seeds: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _values(figures: dict[str, Any], method: str, metric: str) -> list[float] | None:
+    if metric == "gi":  # method is gi_bin_<k> of the entropy method's curve
+        entry = figures["methods"].get("entropy", {})
+        if "gi_hits_per_seed" not in entry:
+            return None
+        k = int(method.rsplit("_", 1)[1])
+        return [h[k] / c[k] if c[k] else math.nan
+                for h, c in zip(entry["gi_hits_per_seed"], entry["gi_counts_per_seed"], strict=True)]
+    entry = figures["methods"].get(method)
+    return None if entry is None else [float(v) for v in entry["per_seed"][metric]]
+
+
+def judge(claim: Claim, figures: dict[str, Any] | None) -> Verdict:
+    """Test one claim on a scenario's figures file (None: not measured)."""
+    if figures is None:
+        return Verdict(claim, stats.NOT_MEASURED, why="no figures file for this scenario")
+    a, b = _values(figures, claim.a, claim.metric), _values(figures, claim.b, claim.metric)
+    if a is None or b is None:
+        lacking = claim.b if a is not None else claim.a
+        name = "entropy" if claim.metric == "gi" else lacking
+        why = figures.get("missing_methods", {}).get(name, f"{name} was not evaluated")
+        return Verdict(claim, stats.NOT_MEASURED, why=why)
+    if claim.expected == "equal":
+        assert claim.margin is not None
+        margin = claim.margin * abs(float(np.nanmean(b))) if claim.relative else claim.margin
+        test = stats.equivalence(a, b, margin) if margin > 0 else stats.welch(a, b)
+    else:
+        test = stats.welch(a, b)
+    verdict = stats.verdict(test, claim.expected) if test.test == "tost" or claim.expected != "equal" \
+        else stats.NOT_MEASURED
+    method_entry = figures["methods"].get("entropy" if claim.metric == "gi" else claim.a, {})
+    return Verdict(claim, verdict, a=stats.mean_ci(a).to_dict(), b=stats.mean_ci(b).to_dict(),
+                   test=test.to_dict(), episodes=int(method_entry.get("episodes", 0)),
+                   seeds=len(figures["training_seeds"]))
+
+
+def load_figures(figures_dir: Path) -> dict[str, dict[str, Any]]:
+    """Every scenario's figures file in ``figures_dir``, by scenario key."""
+    out = {}
+    for key in SCENARIOS:
+        path = figures_dir / f"{key}.json"
+        if path.exists():
+            data = json.loads(path.read_text())
+            if data.get("format") != FORMAT:
+                raise ValueError(f"{path} is not a {FORMAT} figures file")
+            out[key] = data
+    return out
+
+
+def _fmt_stat(s: dict[str, Any] | None, metric: str) -> str:
+    if s is None or s["mean"] is None or math.isnan(s["mean"]):
+        return "–"
+    digits = 1 if metric in ("team_reward", "focal_reward", "steps") else 3
+    ci = "" if s["ci95"] is None or math.isnan(s["ci95"]) else f" ± {s['ci95']:.{digits}f}"
+    return f"{s['mean']:.{digits}f}{ci}"
+
+
+def _fmt_p(test: dict[str, Any] | None) -> str:
+    if test is None or test["p"] is None or math.isnan(test["p"]):
+        return "–"
+    p = test["p"]
+    return f"{p:.2g}" if p >= 1e-4 else "< 1e-4"
+
+
+METRIC_NAMES = {"focal_completed": "focal completion", "others_completed": "others' completion",
+                "focal_reward": "focal reward", "team_reward": "team reward", "steps": "episode steps",
+                "gi": "GI accuracy"}
+
+
+def render(figures_dir: Path, out: Path) -> list[Verdict]:
+    """Test every claim on the figures files and write the report (``out``) with a chart per
+    figure beside it (``<out dir>/results/fig-<N>.png``)."""
+    figures = load_figures(figures_dir)
+    verdicts = [judge(c, figures.get(c.scenario)) for c in CLAIMS]
+    charts = _charts(figures, out.parent / "results")
+    base = out.parent.resolve()
+    rel = figures_dir.resolve().relative_to(base) if figures_dir.resolve().is_relative_to(base) \
+        else figures_dir
+    lines = ["# Results: the paper's experiments, measured", "",
+             "Generated by `coexist results` from the figures files in "
+             f"`{rel}/` (each written by `coexist results --figure N`); nothing here is typed by hand.",
+             "", "Protocol (the paper's §4): per training seed, 300 episodes per scenario (100 setups × "
+             "3 goal combinations, spread evenly over a scenario's combinations); the focal agent runs "
+             "the policies of its training seed, the others the task policies of the next training "
+             "seed, so partners were not the ones the helpers and the goal-inference model trained "
+             "beside. Every figure is a mean over training seeds ± the half-width of a 95% Student-t "
+             "interval over the per-seed means. Every verdict is a test over those per-seed means "
+             "(α = 0.05): Welch's two-sample t-test for \"A beats B\" (*reversed*: significant the "
+             "other way), two one-sided Welch tests (TOST) for \"A and B tie within a margin\".", "",
+             "## Findings", "",
+             "| fig. | scenario | claim | the paper | A | B | p | verdict |",
+             "|---|---|---|---|---|---|---|---|"]
+    for v in verdicts:
+        c = v.claim
+        a_name = "entropy" if c.metric == "gi" else c.a
+        label_a = f"{c.a.replace('gi_bin_', 'bin ')}" if c.metric == "gi" else a_name
+        label_b = f"{c.b.replace('gi_bin_', 'bin ')}" if c.metric == "gi" else c.b
+        if v.verdict == stats.NOT_MEASURED:
+            cells = ["–", "–", "–", f"not measured: {v.why}"]
+        else:
+            margin = ""
+            if v.test and v.test.get("margin") is not None:
+                margin = f" (margin {v.test['margin']:.3g})"
+            cells = [f"{label_a} {_fmt_stat(v.a, c.metric)}", f"{label_b} {_fmt_stat(v.b, c.metric)}",
+                     _fmt_p(v.test) + margin, f"**{v.verdict}**" if v.verdict != stats.REPRODUCED
+                     else v.verdict]
+        lines.append(f"| {c.figure} | {c.scenario} | {c.text} ({METRIC_NAMES.get(c.metric, c.metric)}) | "
+                     f"{c.paper} | " + " | ".join(cells) + " |")
+    counts = {k: sum(v.verdict == k for v in verdicts) for k in
+              (stats.REPRODUCED, stats.NOT_REPRODUCED, stats.REVERSED, stats.NOT_MEASURED)}
+    lines += ["", "Of " + str(len(verdicts)) + " claims: "
+              + ", ".join(f"{n} {k}" for k, n in counts.items()) + ".", ""]
+    lines += ["## Figures", ""]
+    for number in sorted(FIGURES, key=int):
+        mine = [v for v in verdicts if v.claim.figure == number]
+        measured = [v for v in mine if v.verdict != stats.NOT_MEASURED]
+        held = sum(v.verdict == stats.REPRODUCED for v in measured)
+        overall = ("not measured" if not measured else "reproduced" if held == len(mine)
+                   else "reversed" if all(v.verdict == stats.REVERSED for v in measured)
+                   else "not reproduced" if held == 0 else "partly reproduced")
+        lines += [f"### Fig. {number}: {FIGURE_TITLES[number]}", "",
+                  f"Verdict: **{overall}** ({held} of {len(mine)} claims; "
+                  f"reproduce with `coexist results --figure {number}`).", ""]
+        for key in FIGURES[number]:
+            f = figures.get(key)
+            if f is None:
+                lines.append(f"- `{key}`: not measured (no figures file).")
                 continue
-            runnable = [(c, _available(store, env, c)) for c in combos]
-            runnable = [(c, m) for c, m in runnable if m]
-            if not runnable:
-                sections.append(f"### {env}, {agents} agents\n\nNot evaluated: the zoo lacks its policies.\n")
-                continue
-            methods = [m for m in METHODS if all(m in ms for _, ms in runnable)]
-            options: dict[str, Any] = {"scenario": "interaction"} if env == "cooking" else {}
-            scenario = trained_world(store, Scenario(env, agents, tuple(c for c, _ in runnable), options))
-            results = evaluate(store, scenario, methods=methods, episodes=episodes, seeds=seeds)
-            target = figures_dir / f"{env}-{agents}"
-            summary = write_report(target, scenario, results)
-            goal_count = len(store.get_environment(env).goals)
-            found = _findings(env, agents, summary, goal_count)
-            section = (f"### {env}, {agents} agents\n\nTraining seeds: "
-                       f"{_training_seeds(store, env)}; evaluation seeds: {len(seeds)}; "
-                       f"{episodes} episodes per combination per seed.\n\n"
-                       + _report_table(target, out.parent))
-            joint_combos = tuple(c for c, ms in runnable if "joint" in ms)
-            if "joint" not in methods and joint_combos and any(f.claim == JOINT_CLAIM for f in found):
-                # A joint learner serves only the combination it was trained for: compare it with
-                # blending on that combination alone rather than leave the claim unmeasured.
-                sub = Scenario(env, agents, joint_combos, scenario.env_options)
-                sub_target = figures_dir / f"{env}-{agents}-joint"
-                sub_summary = write_report(sub_target, sub, evaluate(
-                    store, sub, methods=["entropy", "joint"], episodes=episodes, seeds=seeds))
-                label = f"{env}, {agents} agents ({', '.join('+'.join(c) for c in joint_combos)})"
-                found = [f for f in found if f.claim != JOINT_CLAIM] + [
-                    Finding(f.claim, label, f.holds, f.figures, f.verdict)
-                    for f in _findings(env, agents, sub_summary, goal_count) if f.claim == JOINT_CLAIM]
-                section += (f"\nThe joint learner on the combination it was trained for ({label}):\n\n"
-                            + _report_table(sub_target, out.parent))
-            findings += found
-            sections.append(section)
-        gpl_text, gpl_findings = ("", []) if environments and GPL_SCENARIO[0] not in environments \
-            else gpl_section(store, figures_dir, out.parent, episodes=episodes, seeds=seeds)
-        findings += gpl_findings
-        store.close()
-    seed_list = ", ".join(map(str, seeds))
-    lines = ["# Results: the paper's findings on our environments", "",
-             "Regenerate with `coexist results --zoo zoo --out docs/results.md` "
-             f"(episodes per combination per seed: {episodes}; evaluation seeds: {seed_list}).",
-             "Figures are means over evaluation seeds ± the half-width of a 95% interval; a claim that one",
-             "method beats another holds when the difference exceeds the two intervals combined.", "",
-             "## Findings", "", "| claim | scenario | reproduced | measured |", "|---|---|---|---|"]
-    for f in findings:
-        verdict = f.verdict if f.holds else f"**{f.verdict}**"
-        lines.append(f"| {f.claim} | {f.scenario} | {verdict} | {f.figures} |")
-    notes = out.with_name(out.stem + "-notes.md")  # hand-written reading of the figures, kept
-    if notes.exists():
-        lines += ["", "## Reading the figures", "", f"(From `{notes.name}`, written by hand.)", "",
-                  notes.read_text().strip()]
-    lines += ["", "## Scenarios", "", *sections]
-    if gpl_text:
-        lines += ["", gpl_text]
-    out.write_text("\n".join(lines) + "\n")
-    return findings
+            training = f.get("training", {})
+            lines.append(
+                f"- `{key}`: {len(f['training_seeds'])} training seeds, {f['episodes']:,} episodes "
+                f"({f['episodes_per_seed_per_combination']} per combination per seed per method), "
+                f"{f['episodes_per_s']} episodes/s; evaluation {f['wall_time_s'] / 3600:.2f} CPU-h, "
+                f"training {training.get('cpu_hours', '?')} CPU-h; commit {f['commit'][:7]}, {f['when']}.")
+            for m, why in f.get("missing_methods", {}).items():
+                lines.append(f"  - {m} not evaluated: {why}.")
+            link = f.get("entropy_and_steps")
+            if link is not None and number == "10":
+                lines.append(f"  - task-policy entropy against episode length (entropy blending, "
+                             f"{link['n']} episodes): Spearman ρ = {link['rho']:.3f}, p = {link['p']:.2g}.")
+        if number in charts:
+            lines += ["", f"![Fig. {number}](results/{charts[number].name})"]
+        lines.append("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines))
+    (figures_dir / "verdicts.json").write_text(
+        json.dumps([v.to_dict() for v in verdicts], indent=1, default=str) + "\n")
+    return verdicts
+
+
+_BARS = {"7": ("focal_completed", "others_completed"), "8": ("team_reward",), "10": ("team_reward",),
+         "11": ("team_reward",)}
+_ORDER = ("entropy", "equal", "perfect_gi", "joint", "gpl", "task")
+
+
+def _charts(figures: dict[str, dict[str, Any]], out_dir: Path) -> dict[str, Path]:
+    """Bar charts (mean over training seeds, 95% interval) per figure, one panel per scenario, and
+    Fig. 9's accuracy curve with its standard deviation over seeds shaded, as the paper draws them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    for number, keys in FIGURES.items():
+        present = [k for k in keys if k in figures]
+        if not present:
+            continue
+        fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.4), squeeze=False)
+        for ax, key in zip(axes[0], present, strict=True):
+            f = figures[key]
+            if number == "9":
+                _gi_curve(ax, f)
+            else:
+                _bars(ax, f, _BARS[number], number)
+            ax.set_title(f"{key} ({len(f['training_seeds'])} seeds)", fontsize=9)
+        fig.tight_layout()
+        path = out_dir / f"fig-{number}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written[number] = path
+    return written
+
+
+def _bars(ax: Any, f: dict[str, Any], metrics: tuple[str, ...], number: str) -> None:
+    shown = {"7": ("entropy", "joint"), "11": ("entropy", "equal")}.get(number, _ORDER)
+    methods = [m for m in _ORDER if m in f["methods"] and m in shown]
+    width = 0.8 / len(metrics)
+    xs = np.arange(len(methods))
+    for k, metric in enumerate(metrics):
+        summaries = [stats.mean_ci(f["methods"][m]["per_seed"][metric]) for m in methods]
+        ax.bar(xs + (k - (len(metrics) - 1) / 2) * width, [s.mean for s in summaries], width,
+               yerr=[0.0 if math.isnan(s.ci95) else s.ci95 for s in summaries], capsize=3,
+               label=METRIC_NAMES[metric])
+        if number == "7" and "task" in f["methods"]:  # the paper's red line: the task policy alone
+            ax.axhline(stats.mean_ci(f["methods"]["task"]["per_seed"][metric]).mean, color="red",
+                       lw=1, ls="--" if k else "-")
+    ax.set_xticks(xs, methods, fontsize=8)
+    if len(metrics) > 1:
+        ax.legend(frameon=False, fontsize=7)
+    ax.set_ylabel(METRIC_NAMES[metrics[0]] if len(metrics) == 1 else "completion rate", fontsize=8)
+
+
+def _gi_curve(ax: Any, f: dict[str, Any]) -> None:
+    entry = f["methods"].get("entropy", {})
+    if "gi_hits_per_seed" not in entry:
+        return
+    acc = np.array([[h / c if c else np.nan for h, c in zip(hs, cs, strict=True)]
+                    for hs, cs in zip(entry["gi_hits_per_seed"], entry["gi_counts_per_seed"], strict=True)])
+    centres = (np.arange(TIME_BINS) + 0.5) / TIME_BINS
+    mean, sd = np.nanmean(acc, axis=0), np.nanstd(acc, axis=0)
+    ax.plot(centres, mean, marker="o")
+    ax.fill_between(centres, mean - sd, mean + sd, alpha=0.25)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("normalised episode time", fontsize=8)
+    ax.set_ylabel("goal-inference accuracy", fontsize=8)
+
+
+def figure_scenarios(figure: str) -> tuple[str, ...]:
+    """The scenarios figure ``figure`` needs (``all``: every scenario)."""
+    if figure == "all":
+        return tuple(SCENARIOS)
+    if figure not in FIGURES:
+        raise ValueError(f"unknown figure {figure!r}; the paper's figures measured here: "
+                         f"{', '.join(sorted(FIGURES, key=int))} (or all)")
+    return FIGURES[figure]

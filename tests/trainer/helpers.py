@@ -56,3 +56,29 @@ def register_random_particle(store: PolicyStore, kind: str, goal: str, seed: int
         tensors[name] = tensors[name] * 4.0
     store.register("particle", kind, goal, encode_safetensors(tensors), spec, actor="t",
                    aliases=["production"], metadata=metadata)
+
+
+def particle_seed_store(path: Any, seeds: tuple[int, ...], combos: tuple[tuple[str, ...], ...],
+                        plan: str = "particle", without_joint: dict[int, str] | None = None
+                        ) -> PolicyStore:
+    """A particle store as a plan with several training seeds leaves it: for every seed, random
+    task and interaction policies of every goal in ``combos``, a GI model and a joint learner per
+    combination (but ``without_joint[seed]``), each version's seed and plan in its metadata."""
+    store = PolicyStore.open(f"sqlite:///{path / 'seeds.sqlite'}", str(path / "art"), check_schema=False)
+    store.upgrade()
+    spec = envs.make("particle").spec()
+    store.register_environment(spec.name, {k: list(v) for k, v in spec.observation_shapes.items()},
+                               spec.action_count, spec.goals, spec.options, actor="t")
+    goals = sorted({g for c in combos for g in c})
+    for seed in seeds:
+        meta: dict[str, object] = {"seed": seed, "plan": {"name": plan},
+                                   "summary": {"wall_time_s": 36.0}}
+        for i, goal in enumerate(goals):
+            register_random_particle(store, "task", goal, 1000 * seed + i, meta)
+            register_random_particle(store, "interaction", goal, 1000 * seed + 100 + i, meta)
+        register_random_particle(store, "goal_inference", "", 1000 * seed + 200, meta)
+        for j, combo in enumerate(combos):
+            name = "+".join(combo)
+            if (without_joint or {}).get(seed) != name:
+                register_random_particle(store, "joint", name, 1000 * seed + 300 + j, meta)
+    return store

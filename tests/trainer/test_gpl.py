@@ -269,25 +269,33 @@ def test_a_plan_trains_gpl_beside_its_task_policy_and_skips_it_when_rerun(tmp_pa
         parse_plan(raw | {"gpl": {"episodes": 4, "gpl": {"nonsense": 1}}})
 
 
-def test_the_results_report_has_a_gpl_section(tmp_path: Path) -> None:
-    from trainer.results import gpl_section
+def test_the_paper_evaluation_plays_gpl_where_every_training_seed_has_one(tmp_path: Path) -> None:
+    """Fig. 10's LBF panel: GPL is measured beside blending only when each training seed has a GPL
+    version; otherwise the figures file says which seed lacks it."""
+    from trainer.evaluate import alias_training_seeds, evaluate_training_seeds
+    from trainer.results import SCENARIOS, available_methods
 
     store = _store(tmp_path, 8)
     task = parse_spec(paper_spec("task", [4, 8, 8], action_count=6))
-    store.register("foraging", "task", "collect_food", encode_safetensors(init_tensors(task, 0)),
-                   task.to_json(), actor="test", aliases=["production"])
-    gi = parse_spec(paper_spec("goal_inference", [3, 4, 8, 8], action_count=6, goal_count=1))
-    store.register("foraging", "goal_inference", "", encode_safetensors(init_tensors(gi, 0)), gi.to_json(),
-                   actor="test", aliases=["production"])  # the engine reads the others' histories
-    docs = tmp_path / "docs"
-    empty, none = gpl_section(store, docs / "results", docs, episodes=1, seeds=(0, 1))
-    assert "Not evaluated: the zoo has no GPL policy." in empty and none == []
+    gpl = gpl_spec((4, 8, 8), 6, GPLConfig(**SMALL_NET))
+    for seed in (0, 1):
+        meta = {"seed": seed, "plan": {"name": "foraging"}}
+        store.register("foraging", "task", "collect_food", encode_safetensors(init_tensors(task, seed)),
+                       task.to_json(), actor="test", metadata=meta)
     tensors = {k: v.numpy() for k, v in _network((4, 8, 8)).state_dict_for_artifact().items()}
-    store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors),
-                   gpl_spec((4, 8, 8), 6, GPLConfig(**SMALL_NET)), actor="test", aliases=["production"],
-                   metadata={"training_cost": {"wall_time_s": 12.5, "env_steps": 3400, "episodes": 9}})
-    text, _ = gpl_section(store, docs / "results", docs, episodes=1, seeds=(0, 1))
-    assert "## GPL" in text and "| gpl |" in text and "| task |" in text
-    assert "| **GPL** | foraging/gpl/collect_food@1 | 12 | 3,400 | 9 |" in text
-    assert (tmp_path / "docs" / "results" / "foraging-5-gpl" / "reward.png").exists()
+    store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors), gpl, actor="test",
+                   metadata={"seed": 0, "plan": {"name": "foraging"}})
+    assert alias_training_seeds(store, "foraging") == [0, 1]
+    spec = SCENARIOS["foraging-5"]
+    methods, missing = available_methods(store, spec, [0, 1])
+    assert methods == ["task"]
+    assert "foraging/gpl/collect_food has no version of training seed 1" in missing["gpl"]
+    store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors), gpl, actor="test",
+                   metadata={"seed": 1, "plan": {"name": "foraging"}})
+    alias_training_seeds(store, "foraging")
+    assert "gpl" in available_methods(store, spec, [0, 1])[0]
+    scenario = Scenario("foraging", 5, spec.combinations, {"max_steps": 20})
+    results = evaluate_training_seeds(store, scenario, [0, 1], methods=["gpl"], setups=1)
+    assert [(r.method, r.seed, r.partner_seed) for r in results] == [("gpl", 0, 1), ("gpl", 1, 0)]
+    assert all(0 < r.steps <= 20 for r in results)
     store.close()

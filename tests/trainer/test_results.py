@@ -1,66 +1,201 @@
-"""`coexist results`: a zoo in, a Markdown report with the paper's findings checked out."""
+"""`coexist results`: the paper's protocol over training seeds, figures files, and verdicts by test."""
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
+from typing import Any
 
-from policy_store.store import PolicyStore
-from policy_store.zoo import export_zoo
-from trainer.results import generate
+import pytest
+from helpers import particle_seed_store
+from typer.testing import CliRunner
 
+from service.cli import app
+from trainer import results as paper
+from trainer import stats
+from trainer.evaluate import (
+    Scenario,
+    _World,
+    alias_training_seeds,
+    evaluate_training_seeds,
+)
 
-def test_results_from_a_zoo(particle_store: PolicyStore, tmp_path: Path) -> None:
-    export_zoo(particle_store, tmp_path / "zoo")
-    out = tmp_path / "docs" / "results.md"
-    out.parent.mkdir()
-    findings = generate(tmp_path / "zoo", out, episodes=2, seeds=(0, 1))
-    text = out.read_text()
-    claims = {f.claim for f in findings}
-    assert "entropy blending raises the others' completion over task only" in claims
-    assert "goal-inference accuracy rises over the episode" in claims
-    assert all(f.scenario == "particle, 2 agents" for f in findings)
-    assert "### particle, 5 agents\n\nNot evaluated: the zoo lacks its policies." in text
-    assert "| entropy |" in text and "| joint |" in text  # (a0, e4) has a joint learner in the zoo
-    assert (tmp_path / "docs" / "results" / "particle-2" / "completion.png").exists()
-    assert "](results/particle-2/completion.png)" in text
+COMBOS = paper.SCENARIOS["particle-2"].combinations
 
 
-def test_a_joint_learner_is_compared_on_its_own_combination(tmp_path: Path) -> None:
-    """Cooking's joint learner exists for one of the 2-agent combinations only: the claim that
-    blending beats it is measured on that combination instead of being left unmeasured."""
-    from policy_store.artifacts import encode_safetensors
-    from policy_store.networks import init_tensors, paper_spec, parse_spec
-    from trainer import envs
+def test_each_seed_plays_beside_the_next_seeds_task_policies(tmp_path: Path) -> None:
+    store = particle_seed_store(tmp_path, (3, 5, 8), COMBOS)
+    assert alias_training_seeds(store, "particle") == [3, 5, 8]
+    loaded: list[str] = []
+    real_load = store.load
 
-    store = PolicyStore.open(f"sqlite:///{tmp_path / 'c.sqlite'}", str(tmp_path / "art"), check_schema=False)
-    store.upgrade()
-    spec = envs.make("cooking").spec()
-    store.register_environment(spec.name, {k: list(v) for k, v in spec.observation_shapes.items()},
-                               spec.action_count, spec.goals, spec.options, actor="t")
+    def spy(ref: Any) -> Any:
+        loaded.append(str(ref))
+        return real_load(ref)
 
-    def register(kind: str, goal: str, seed: int) -> None:
-        view = "task" if kind == "joint" else kind
-        net = paper_spec(kind, spec.observation_shapes[view], action_count=spec.action_count,
-                         goal_count=len(spec.goals), hidden=(8,))
-        store.register("cooking", kind, goal, encode_safetensors(init_tensors(parse_spec(net), seed)), net,
-                       actor="t", aliases=["production"])
-
-    for i, goal in enumerate(("tomato_lettuce", "bread_carrot", "cucumber_onion", "bread_banana")):
-        register("task", goal, i)
-    register("interaction", "bread_carrot", 10)
-    register("interaction", "bread_banana", 11)
-    register("goal_inference", "", 12)
-    register("joint", "tomato_lettuce+bread_carrot", 13)
-    export_zoo(store, tmp_path / "zoo")
+    store.load = spy  # type: ignore[method-assign]
+    scenario = Scenario("particle", 2, COMBOS[:2])
+    results = evaluate_training_seeds(store, scenario, [3, 5, 8], methods=["task", "joint"], setups=2)
+    assert len(results) == 3 * 2 * 2 * 2  # seeds × methods × combinations × setups
+    assert {(r.seed, r.partner_seed) for r in results} == {(3, 5), (5, 8), (8, 3)}
+    others = sorted({ref for ref in loaded if "/task/" in ref and ":seed-" in ref})  # not the engine's
+    # Training seed 3's partners (e4, b1 are the others' goals) come from seed 5, and so on round.
+    assert others == sorted(f"particle/task/{g}:seed-{s}" for g in ("b1", "e4") for s in (5, 8, 3))
+    joints = sorted({ref for ref in loaded if "/joint/" in ref})
+    assert joints == sorted(f"particle/joint/{'+'.join(c)}:seed-{s}" for c in COMBOS[:2] for s in (3, 5, 8))
+    for seed in (3, 5, 8):  # each alias is that seed's version
+        assert store.resolve("particle/task/b1", f"seed-{seed}").metadata["seed"] == seed
+    with pytest.raises(ValueError, match="two training seeds"):
+        evaluate_training_seeds(store, scenario, [3], methods=["task"], setups=1)
     store.close()
+
+
+def test_seed_aliases_follow_each_plans_newest_version_and_skip_deprecated(tmp_path: Path) -> None:
+    store = particle_seed_store(tmp_path, (0, 1), COMBOS[:1])
+    from helpers import register_random_particle
+
+    # A newer seed-1 version from the same plan, and one from another plan: the first wins.
+    register_random_particle(store, "task", "a0", 77, {"seed": 1, "plan": {"name": "particle"}})
+    newest = store.list_versions(env="particle", kind="task", goal="a0").items[-1]
+    register_random_particle(store, "task", "a0", 78, {"seed": 1, "plan": {"name": "particle-zoo"}})
+    register_random_particle(store, "task", "a0", 79, {"seed": 0, "plan": {"name": "particle"}})
+    deprecated = store.list_versions(env="particle", kind="task", goal="a0").items[-1]
+    store.deprecate(deprecated.ref, actor="t", reason="broken")
+    assert alias_training_seeds(store, "particle", plan="particle") == [0, 1]
+    assert store.resolve("particle/task/a0", "seed-1").number == newest.number
+    seed0 = store.resolve("particle/task/a0", "seed-0")
+    assert seed0.metadata["seed"] == 0 and seed0.number != deprecated.number
+    assert alias_training_seeds(store, "particle", plan="nothing") == []
+    store.close()
+
+
+def test_goal_inference_is_binned_by_each_episodes_own_length() -> None:
+    world = _World.__new__(_World)
+    world._gi = [(0, 1.0, 1), (4, 0.0, 1), (9, 1.0, 1)]
+    world.t = 10  # a 10-step episode: step t is in bin t
+    hits, counts = world.gi_bins()
+    assert counts == [1, 0, 0, 0, 1, 0, 0, 0, 0, 1] and hits[9] == 1.0 and hits[4] == 0.0
+    world.t = 50  # the same steps in a 50-step episode all fall in its first tenth
+    hits, counts = world.gi_bins()
+    assert counts[0] == 2 and counts[1] == 1 and sum(counts) == 3
+
+
+def _figures(methods: dict[str, dict[str, list[float]]], seeds: int = 5, **extra: Any) -> dict[str, Any]:
+    return {"format": paper.FORMAT, "training_seeds": list(range(seeds)), "episodes": 30 * seeds,
+            "methods": {m: {"episodes": 30 * seeds, "per_seed": v} for m, v in methods.items()}, **extra}
+
+
+def test_verdicts_come_from_the_tests_over_training_seeds() -> None:
+    claim = next(c for c in paper.CLAIMS if c.figure == "8" and c.scenario == "cooking-2"
+                 and c.a == "entropy" and c.b == "joint")
+    ahead = _figures({"entropy": {"team_reward": [40.0, 41.0, 39.5, 40.5, 40.2]},
+                      "joint": {"team_reward": [17.0, 18.0, 16.0, 17.5, 19.0]}})
+    v = paper.judge(claim, ahead)
+    assert v.verdict == stats.REPRODUCED and v.test is not None and v.test["p"] < 1e-4
+    assert v.a is not None and v.a["n"] == 5 and v.seeds == 5
+    behind = _figures({"entropy": {"team_reward": [17.0, 18.0, 16.0, 17.5, 19.0]},
+                       "joint": {"team_reward": [40.0, 41.0, 39.5, 40.5, 40.2]}})
+    assert paper.judge(claim, behind).verdict == stats.REVERSED
+    noise = _figures({"entropy": {"team_reward": [10.0, 30.0, 20.0, 25.0, 15.0]},
+                      "joint": {"team_reward": [18.0, 22.0, 19.0, 21.0, 20.0]}})
+    assert paper.judge(claim, noise).verdict == stats.NOT_REPRODUCED
+    assert paper.judge(claim, None).verdict == stats.NOT_MEASURED
+    missing = _figures({"entropy": {"team_reward": [1.0] * 5}},
+                       missing_methods={"joint": "cooking/joint/x has no version of training seed 2"})
+    v = paper.judge(claim, missing)
+    assert v.verdict == stats.NOT_MEASURED and "training seed 2" in v.why
+    # Equivalence within 5 points of completion: a 1-point gap with little noise holds, 20 points not.
+    tie = next(c for c in paper.CLAIMS if c.metric == "focal_completed" and c.expected == "equal"
+               and c.scenario == "particle-2")
+    near = _figures({"entropy": {"focal_completed": [0.90, 0.91, 0.89, 0.90, 0.92]},
+                     "task": {"focal_completed": [0.91, 0.92, 0.90, 0.91, 0.91]}})
+    assert paper.judge(tie, near).verdict == stats.REPRODUCED
+    far = _figures({"entropy": {"focal_completed": [0.70, 0.71, 0.69, 0.70, 0.72]},
+                    "task": {"focal_completed": [0.91, 0.92, 0.90, 0.91, 0.91]}})
+    assert paper.judge(tie, far).verdict == stats.NOT_REPRODUCED
+
+
+def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> None:
+    store = particle_seed_store(tmp_path, (0, 1, 2), COMBOS, without_joint={2: "d3+a4"})
+    figures = tmp_path / "docs" / "figures" / "paper"
+    written = paper.measure(store, ["particle-2", "cooking-2"], figures, plan="particle",
+                            episodes_per_seed=3)
+    store.close()
+    assert list(written) == ["particle-2"]  # the store has no cooking
+    data = json.loads(written["particle-2"].read_text())
+    assert data["training_seeds"] == [0, 1, 2] and data["episodes_per_seed_per_combination"] == 1
+    assert set(data["methods"]) == {"entropy", "equal", "task", "perfect_gi"}
+    assert "training seed 2" in data["missing_methods"]["joint"]  # one seed lacks a joint learner
+    assert data["episodes"] == 4 * 3 * 3 and data["methods"]["task"]["episodes"] == 9
+    assert all(len(v) == 3 for v in data["methods"]["entropy"]["per_seed"].values())
+    versions = 3 * (6 * 2 + 1) + 3 + 3 + 2  # task + interaction per goal, GI; 8 joint learners
+    assert data["training"]["cpu_hours"] == pytest.approx(versions * 36.0 / 3600, abs=1e-3)
+    hits = data["methods"]["entropy"]["gi_counts_per_seed"]
+    assert [sum(h) for h in hits] == [3 * 50] * 3  # one guess a step, 50 steps, 3 episodes a seed
+
     out = tmp_path / "docs" / "results.md"
-    out.parent.mkdir()
-    findings = generate(tmp_path / "zoo", out, episodes=1, seeds=(0,), environments=("cooking",))
-    joint = [f for f in findings if f.claim == "blending beats the joint learner (team reward)"]
-    assert [(f.scenario, f.verdict == "not measured") for f in joint] == [
-        ("cooking, 2 agents (tomato_lettuce+bread_carrot)", False),
-        ("cooking, 3 agents", True)]  # no 3-agent joint learner in this zoo
-    assert joint[0].verdict != "not measured" and "entropy" in joint[0].figures
+    verdicts = paper.render(figures, out)
+    assert len(verdicts) == len(paper.CLAIMS)
     text = out.read_text()
-    assert "The joint learner on the combination it was trained for" in text
-    assert (tmp_path / "docs" / "results" / "cooking-2-joint" / "report.md").exists()
+    by_scenario = {v.claim.scenario for v in verdicts if v.verdict != stats.NOT_MEASURED}
+    assert by_scenario == {"particle-2"}
+    joint = [v for v in verdicts if v.claim.scenario == "particle-2" and "joint" in (v.claim.a, v.claim.b)]
+    assert joint and all(v.verdict == stats.NOT_MEASURED and "training seed 2" in v.why for v in joint)
+    measured = [v for v in verdicts if v.verdict != stats.NOT_MEASURED]
+    assert all(v.test is not None and not math.isnan(v.test["p"]) for v in measured)
+    assert "| 11 | particle-2 | entropy weighting beats equal weighting" in text
+    assert "figures/paper/" in text and "](results/fig-7.png)" in text
+    assert (tmp_path / "docs" / "results" / "fig-9.png").stat().st_size > 1000
+    assert json.loads((figures / "verdicts.json").read_text())[0]["claim"]["figure"] == "7"
+
+
+def test_the_command_measures_a_figure_and_refuses_bad_input(tmp_path: Path) -> None:
+    store = particle_seed_store(tmp_path, (0, 1), COMBOS)
+    url, root = f"sqlite:///{tmp_path / 'seeds.sqlite'}", str(tmp_path / "art")
+    store.close()
+    runner = CliRunner()
+    figures, out = tmp_path / "fig", tmp_path / "docs" / "results.md"
+    common = ["--figures-dir", str(figures), "--out", str(out)]
+    bad = runner.invoke(app, ["results", "--figure", "6", *common])
+    assert bad.exit_code == 1 and "unknown figure '6'" in bad.output
+    one = runner.invoke(app, ["results", "--figure", "7", "--seeds", "0", "--database-url", url,
+                              "--artifact-root", root, *common])
+    assert one.exit_code == 1 and "two or more training seeds" in one.output
+    ok = runner.invoke(app, ["results", "--figure", "11", "--episodes-per-seed", "3",
+                             "--database-url", url, "--artifact-root", root, *common])
+    assert ok.exit_code == 0, ok.output
+    assert (figures / "particle-2.json").exists() and "measured claims reproduced" in ok.output
+    again = runner.invoke(app, ["results", *common])  # render only, from the files
+    assert again.exit_code == 0 and out.read_text().startswith("# Results")
+
+
+def test_every_claim_names_a_known_scenario_and_methods() -> None:
+    for c in paper.CLAIMS:
+        spec = paper.SCENARIOS[c.scenario]
+        if c.metric != "gi":
+            assert {c.a, c.b} <= set(spec.methods), c
+        assert c.expected in ("greater", "less", "equal") and (c.expected != "equal" or c.margin)
+    assert set(paper.FIGURES) == {"7", "8", "9", "10", "11"}
+    assert paper.figure_scenarios("all") == tuple(paper.SCENARIOS)
+
+
+def test_independent_partners_replace_the_next_seeds_where_a_scenario_asks(tmp_path: Path) -> None:
+    from trainer.independent import train_partners
+
+    store = particle_seed_store(tmp_path, (0, 1), COMBOS)
+    figures = tmp_path / "fig"
+    assert paper.measure(store, ["particle-2-sb3"], figures, episodes_per_seed=3) == {}  # no partners yet
+    methods, missing = paper.available_methods(store, paper.SCENARIOS["particle-2-sb3"], [0, 1])
+    assert methods == [] and "aliased 'sb3'" in missing["entropy"]
+    sb3 = train_partners(store, "particle", ["e4", "b1", "a4"], episodes=2, seed=0)
+    loaded: list[str] = []
+    real_load = store.load
+    store.load = lambda ref: (loaded.append(str(ref)), real_load(ref))[1]  # type: ignore[method-assign]
+    written = paper.measure(store, ["particle-2-sb3"], figures, episodes_per_seed=3)
+    data = json.loads(written["particle-2-sb3"].read_text())
+    assert data["partners"] == "the task policies aliased 'sb3'" and data["training_seeds"] == [0, 1]
+    assert sorted({r for r in loaded if "/task/" in r and ":" in r}) == sorted(
+        f"particle/task/{g}:sb3" for g in ("e4", "b1", "a4"))
+    assert len(sb3) == 3
+    store.close()
