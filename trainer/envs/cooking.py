@@ -168,6 +168,7 @@ OPTION_DEFAULTS: dict[str, Any] = {
     "time_penalty": 5.0,
     "render_mode": None,
     "plates_per_agent": None,
+    "stay_after_delivery": False,
 }
 RESET_OPTIONS = ("goals", "scenario", "positions", "items")
 
@@ -277,6 +278,10 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
       plates_per_agent: ``None`` (each plate dispenser gives a plate whenever asked) or how many
       plates a dispenser gives per episode for each agent in its room (CookingZoo's dispenser
       holds one plate, for the one agent of its kitchen).
+      stay_after_delivery: ``False`` (an agent that delivers is terminated and leaves the kitchen)
+      or ``True``: it stays, empty-handed, and keeps acting with reward 0 (it is paid one delivery
+      only); the episode ends when every agent has delivered or at ``max_steps``. For measuring
+      what a finished focal agent could still do for the others.
     """
 
     metadata: ClassVar[dict[str, Any]] = {
@@ -299,6 +304,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         time_penalty: float = 5.0,
         render_mode: str | None = None,
         plates_per_agent: int | None = None,
+        stay_after_delivery: bool = False,
     ) -> None:
         self.n_agents = _check_int("n_agents", n_agents, 1, MAX_AGENTS)
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
@@ -311,6 +317,11 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         self.time_penalty = _check_number("time_penalty", time_penalty)
         self.plates_per_agent = (None if plates_per_agent is None
                                  else _check_int("plates_per_agent", plates_per_agent, 1))
+        if not isinstance(stay_after_delivery, bool):
+            raise ValueError(
+                f"option 'stay_after_delivery' must be true or false, got {stay_after_delivery!r}"
+            )
+        self.stay_after_delivery = stay_after_delivery
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"option 'render_mode' must be None, 'rgb_array' or 'ansi', got {render_mode!r}"
@@ -338,6 +349,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         self._recipe_sorted = [[0, 0]] * n
         self._nodes = [0] * n  # bit mask of satisfied NODES per agent
         self._completed = [False] * n
+        self._paid = [False] * n  # delivery reward paid (a staying agent is never paid twice)
         self._live: list[int] = []
         self._content: list[Item | None] = [None] * CELLS
         self._plates: list[Plate] = []
@@ -372,6 +384,8 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         }
         if self.plates_per_agent is not None:  # only when set: stores declared without it match
             options["plates_per_agent"] = self.plates_per_agent
+        if self.stay_after_delivery:  # likewise only when on
+            options["stay_after_delivery"] = True
         if self._goals_option is not None:
             goals = self._goals_option
             options["goals"] = dict(goals) if isinstance(goals, Mapping) else list(goals)
@@ -523,6 +537,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         self._place_agents(positions, rng)
         self._hand = [None] * n
         self._completed = [False] * n
+        self._paid = [False] * n
         self._content = [None] * CELLS
         self._plates = []
         if self.plates_per_agent is not None:  # agent_0 is the left room's, the others the right's
@@ -652,11 +667,20 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         truncations: dict[str, bool] = {}
         infos: dict[str, dict[str, Any]] = {}
         finished: list[int] = []
+        completed = self._completed
         for i in live:
             name = names[i]
+            done = completed[i]
+            if done and self._paid[i]:  # delivered earlier and stayed: its own task is over
+                rewards[name] = 0.0
+                terminations[name] = False
+                truncations[name] = truncate
+                infos[name] = self._info(i)
+                continue
             reward = step_reward
-            if self._completed[i]:
+            if done:
                 reward += self.delivery_reward
+                self._paid[i] = True
                 finished.append(i)
             elif changed:
                 new = self._node_mask(i)
@@ -668,15 +692,24 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
                     )
                     self._nodes[i] = new
             rewards[name] = reward
-            terminations[name] = self._completed[i]
-            truncations[name] = truncate and not self._completed[i]
+            terminations[name] = done
+            truncations[name] = truncate and not done
             infos[name] = self._info(i)
 
         last_pos = {i: pos[i] for i in finished}
         if finished:
-            for i in finished:
-                pos[i] = -1  # a finished agent leaves the kitchen (its hands are empty)
-            self._live = [i for i in live if pos[i] >= 0]
+            if self.stay_after_delivery:
+                # Nobody leaves; everyone terminates at once on the step the last dish is delivered.
+                everyone = all(completed[i] for i in live)
+                for i in live:
+                    terminations[names[i]] = everyone
+                    truncations[names[i]] = truncate and not everyone
+                if everyone:
+                    self._live = []
+            else:
+                for i in finished:
+                    pos[i] = -1  # a finished agent leaves the kitchen (its hands are empty)
+                self._live = [i for i in live if pos[i] >= 0]
         slot = self._slot = (self._slot + 1) % GI_HISTORY
         np.copyto(self._hist_base[slot], self._base)
         self._hist_pos[slot] = list(pos)
@@ -747,7 +780,8 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
             self._base[L_PLATE, here] = 1.0
             return True
         if station == DELIVERY:
-            if not isinstance(hand, Plate) or sorted(hand.contents) != self._recipe_sorted[i]:
+            if (not isinstance(hand, Plate) or sorted(hand.contents) != self._recipe_sorted[i]
+                    or self._completed[i]):  # one delivery per agent (stay_after_delivery)
                 return False
             self._paint(hand, here, 0.0)
             self._plates.remove(hand)

@@ -226,6 +226,117 @@ def test_a_finished_agent_leaves_and_the_others_go_on() -> None:
         env.task_observation("agent_0")
 
 
+# ------------------------------------------------------------------ staying after delivery
+# stay_after_delivery=True: an agent that delivers stays in the kitchen and keeps acting, paid
+# nothing more, until every agent has delivered or the step limit.
+
+SALAD_PLATE = ("plate[lettuce,tomato]", (3, 1))  # agent_0's dish, ready, next to (2, 1)
+CARROT_PLATE = ("plate[bread,carrot]", (5, 0))  # a right-room dish, ready, above (5, 1)
+
+
+def test_stay_after_delivery_is_off_by_default_and_declared_when_on() -> None:
+    off, on = kitchen(n_agents=2), kitchen(n_agents=2, stay_after_delivery=True)
+    assert off.stay_after_delivery is False and on.stay_after_delivery is True
+    assert "stay_after_delivery" not in off.spec().options  # stores declared without it match
+    assert on.spec().options["stay_after_delivery"] is True
+    assert on.spec().revision == off.spec().revision == 2  # the default kitchen is unchanged
+    json.dumps(on.spec().as_dict())
+
+
+def test_a_staying_agent_is_paid_once_then_nothing_and_still_hands_over_an_item() -> None:
+    env = kitchen(n_agents=2, goals=["tomato_lettuce", "bread_carrot"], stay_after_delivery=True)
+    start(env, positions={"agent_0": (1, 2), "agent_1": (4, 4)},
+          items=[*SALAD_ITEMS, ("bread", (0, 4))])  # the bread only the left room reaches
+    for t, action in enumerate(SALAD_SCRIPT, start=1):  # the same rewards as without the option
+        _, rewards, terms, truncs, infos = env.step({"agent_0": action, "agent_1": STAY})
+        assert rewards["agent_0"] == pytest.approx(SALAD_BONUS.get(t, 0.0) - TIME), t
+    assert infos["agent_0"]["completed"] is True and infos["agent_0"]["subgoals_done"] == 5
+    assert terms == {"agent_0": False, "agent_1": False}
+    assert truncs == {"agent_0": False, "agent_1": False}
+    assert env.agents == ["agent_0", "agent_1"]
+    assert where(env, "agent_0") == (2, 1) and env.layout()["holding"]["agent_0"] is None
+    assert env.task_observation("agent_1")[L["others"], 2, 1] == 1  # still seen where it stands
+
+    # To (1, 4), pick up the bread at (0, 4), to (2, 4), put it on the shared counter (3, 4);
+    # agent_1, at (4, 4), takes it in the same step (interactions run in agent order).
+    script = [(LEFT, STAY), (DOWN, STAY), (DOWN, STAY), (DOWN, STAY), (LEFT, STAY),
+              (RIGHT, STAY), (RIGHT, LEFT)]
+    for a0, a1 in script:
+        obs, rewards, terms, truncs, infos = env.step({"agent_0": a0, "agent_1": a1})
+        assert rewards["agent_0"] == 0.0  # no time penalty, no nodes: its task is over
+        assert rewards["agent_1"] == pytest.approx(-TIME)
+        assert infos["agent_0"]["completed"] is True and not terms["agent_0"]
+    assert where(env, "agent_0") == (2, 4)
+    assert env.layout()["holding"] == {"agent_0": None, "agent_1": "bread"}
+    assert obs["agent_0"][L["self"], 2, 4] == 1 and obs["agent_1"][L["others"], 2, 4] == 1
+    gi = env.goal_inference_observation("agent_0")
+    assert [gi[k][L["self"], x, 4] for k, x in enumerate((1, 2, 2))] == [1, 1, 1]
+
+
+def test_a_staying_agent_cannot_deliver_a_second_dish() -> None:
+    env = kitchen(n_agents=2, goals=["tomato_lettuce", "bread_carrot"], stay_after_delivery=True)
+    start(env, positions={"agent_0": (2, 1), "agent_1": (5, 1)},
+          items=[SALAD_PLATE, ("plate[lettuce,tomato]", (3, 2))])
+    paid = [env.step({"agent_0": a, "agent_1": STAY})[1]["agent_0"] for a in (RIGHT, UP)]
+    assert paid == pytest.approx([-TIME, 20.0 - TIME])  # (the nodes held at reset: no node reward)
+    for action in (DOWN, RIGHT, UP, UP):  # the second dish, back to the delivery square, deliver
+        _, rewards, terms, truncs, infos = env.step({"agent_0": action, "agent_1": STAY})
+        assert rewards["agent_0"] == 0.0 and not terms["agent_0"] and not truncs["agent_0"]
+    assert env.layout()["holding"]["agent_0"] == "plate[lettuce,tomato]"  # refused, still held
+    assert env.agents == ["agent_0", "agent_1"] and infos["agent_0"]["completed"] is True
+
+
+@pytest.mark.parametrize("wait", [0, 1])
+def test_staying_agents_all_terminate_once_every_agent_has_delivered(wait: int) -> None:
+    # agent_0 delivers at step 2 (wait 0) or together with agent_1 at step 3 (wait 1).
+    env = kitchen(n_agents=2, goals=["tomato_lettuce", "bread_carrot"], stay_after_delivery=True)
+    start(env, positions={"agent_0": (2, 1), "agent_1": (5, 1)}, items=[SALAD_PLATE, CARROT_PLATE])
+    plan0 = [STAY] * wait + [RIGHT, UP] + [STAY] * (1 - wait)
+    plan1 = [UP, LEFT, UP]  # take the dish at (5, 0), to (4, 1), deliver at (4, 0)
+    for t, (a0, a1) in enumerate(zip(plan0, plan1, strict=True), start=1):
+        _, rewards, terms, truncs, infos = env.step({"agent_0": a0, "agent_1": a1})
+        delivered0 = t == 2 + wait
+        assert rewards["agent_0"] == pytest.approx(
+            0.0 if t > 2 + wait else (20.0 if delivered0 else 0.0) - TIME
+        ), t
+        if t < 3:
+            assert env.agents == ["agent_0", "agent_1"] and not any(terms.values()), t
+    assert rewards["agent_1"] == pytest.approx(20.0 - TIME)
+    assert terms == {"agent_0": True, "agent_1": True}
+    assert truncs == {"agent_0": False, "agent_1": False}
+    assert infos["agent_0"]["completed"] is infos["agent_1"]["completed"] is True
+    assert env.agents == []
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+
+
+def test_staying_agents_are_truncated_at_the_step_limit() -> None:
+    env = kitchen(n_agents=2, goals=["tomato_lettuce", "bread_carrot"], stay_after_delivery=True,
+                  max_steps=4)
+    start(env, positions={"agent_0": (2, 1), "agent_1": (5, 1)}, items=[SALAD_PLATE])
+    for t, a0 in enumerate((RIGHT, UP, STAY, DOWN), start=1):
+        _, rewards, terms, truncs, infos = env.step({"agent_0": a0, "agent_1": STAY})
+        assert truncs == {"agent_0": t == 4, "agent_1": t == 4}, t
+        assert terms == {"agent_0": False, "agent_1": False}, t
+    assert rewards == {"agent_0": 0.0, "agent_1": pytest.approx(-5.0 / 4)}
+    assert infos["agent_0"]["completed"] is True and infos["agent_1"]["completed"] is False
+    assert env.agents == []
+
+
+def test_a_staying_agent_still_blocks_others_and_is_drawn() -> None:
+    env = kitchen(n_agents=3, goals=[None, "bread_carrot", None], stay_after_delivery=True,
+                  render_mode="ansi")
+    start(env, positions={"agent_0": (1, 3), "agent_1": (5, 1), "agent_2": (4, 3)},
+          items=[CARROT_PLATE])
+    for a1, a2 in ((UP, UP), (LEFT, STAY), (UP, STAY), (STAY, UP)):  # agent_1 delivers at (4, 1)
+        _, rewards, *_ = env.step({"agent_0": STAY, "agent_1": a1, "agent_2": a2})
+    assert rewards["agent_1"] == 0.0 and env.agents == ["agent_0", "agent_1", "agent_2"]
+    assert where(env, "agent_1") == (4, 1) and where(env, "agent_2") == (4, 2)  # blocked by it
+    text = env.render()
+    assert isinstance(text, str) and text.splitlines()[1][6 * 4:6 * 4 + 2] == ".1"
+    assert env.interaction_observation("agent_0", "agent_1")[L["others"], 4, 1] == 1
+
+
 # ------------------------------------------------------------------------- movement
 
 
@@ -444,6 +555,9 @@ def test_same_seed_same_episode_other_seed_other_episode() -> None:
         ({"node_reward": "five"}, "'node_reward' must be a number, got 'five'"),
         ({"time_penalty": float("nan")}, "'time_penalty' must be finite"),
         ({"render_mode": "human"}, "'human'"),
+        ({"stay_after_delivery": "yes"}, "'stay_after_delivery' must be true or false, got 'yes'"),
+        ({"stay_after_delivery": 1}, "'stay_after_delivery' must be true or false, got 1"),
+        ({"stay_after_delivery": None}, "'stay_after_delivery'"),
         ({"colour": "red"}, "unknown cooking option 'colour'"),
         ({"goals": ["tomato_lettuce", "pizza"]}, "unknown goal 'pizza'"),
         ({"goals": ["bread_tomato", None]}, "'bread_tomato' cannot be cooked by agent_0"),
@@ -571,6 +685,14 @@ def test_pettingzoo_conformance(n_agents: int) -> None:
         warnings.filterwarnings("ignore", message="unknown reset option")
         parallel_api_test(kitchen(n_agents=n_agents, scenario="interaction"), num_cycles=1000)
     parallel_seed_test(lambda: kitchen(n_agents=n_agents), num_cycles=500)
+
+
+def test_pettingzoo_conformance_staying_after_delivery() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", message="unknown reset option")
+        parallel_api_test(kitchen(n_agents=2, stay_after_delivery=True), num_cycles=1000)
+    parallel_seed_test(lambda: kitchen(n_agents=2, stay_after_delivery=True), num_cycles=500)
 
 
 def test_a_dispenser_can_hold_a_fixed_number_of_plates_per_agent_of_its_room() -> None:
