@@ -65,7 +65,7 @@ fuzz: install
 	$(BIN)/python -m tests.deploy.fuzz --examples $(FUZZ_EXAMPLES)
 
 lint: install
-	$(BIN)/ruff check policy_store service trainer tests benchmarks
+	$(BIN)/ruff check policy_store service trainer tests benchmarks experiments
 	$(BIN)/lint-imports
 	$(BIN)/mypy
 

@@ -116,8 +116,20 @@ class Claim:
 _OUTPERFORM = "Fig. 10 / §4.3: \"outperform the joint learning approach\""
 
 
+TRAINING = {f"training-{env}": env for env in ("cooking", "particle", "foraging")}
+"""Fig. 5's "scenarios": the training curves a plan's seeds recorded, per environment."""
+CURVE_POINTS = 50
+"""Each seed's training curve is kept as this many means of consecutive episodes."""
+
+
 def _claims() -> tuple[Claim, ...]:
     out: list[Claim] = []
+    for key in TRAINING:
+        for kind in ("task", "interaction"):
+            out.append(Claim("5", key, f"the {kind} learners' return rises over training (last tenth "
+                             "of the episodes against the first)", "last_tenth", "first_tenth",
+                             f"{kind}_return", "greater",
+                             "Fig. 5: the task and interaction learners' reward rises (10 seeds)"))
     for env, scen in (("cooking", "cooking-2"), ("particle", "particle-2"), ("particle", "particle-2-sb3")):
         out += [
             Claim("7", scen, "entropy blending completes the focal task more often than the joint learner",
@@ -176,6 +188,7 @@ for _c in CLAIMS:
     if _c.scenario not in FIGURES[_c.figure]:
         FIGURES[_c.figure] += (_c.scenario,)
 FIGURE_TITLES = {
+    "5": "Training: the task and interaction learners' return over episodes",
     "7": "Completion rate, one other agent (entropy blending, joint learner, task only)",
     "8": "Reward with task uncertainty, one other agent (entropy, joint, perfect goal inference)",
     "9": "Goal-inference accuracy over normalised episode time",
@@ -306,6 +319,43 @@ def _speed_link(results: Sequence[EpisodeResult]) -> dict[str, Any] | None:
             "mean_entropy": float(np.mean(entropy)), "mean_steps": float(np.mean(steps))}
 
 
+def _curve(values: Sequence[float], points: int = CURVE_POINTS) -> list[float]:
+    chunks = np.array_split(np.asarray(values, dtype=np.float64), min(points, len(values)))
+    return [float(c.mean()) for c in chunks]
+
+
+def measure_training(store: PolicyStore, env: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """Fig. 5's figures: per kind and training seed, the return over training averaged over the
+    kind's goals (each version's ``metadata.curves.episode_return``, at the ``seed-<s>`` alias),
+    as :data:`CURVE_POINTS` means, and the mean of its first and last tenth of episodes."""
+    kinds: dict[str, Any] = {}
+    for kind in ("task", "interaction"):
+        per_seed_curves, first, last, goals = [], [], [], 0
+        for seed in seeds:
+            curves = []
+            for policy in store.list_policies(env=env, kind=kind):
+                try:
+                    v = store.resolve(policy.name, SEED_ALIAS.format(seed))
+                except StoreError:
+                    continue
+                returns = (v.metadata.get("curves") or {}).get("episode_return")
+                if isinstance(returns, list) and len(returns) >= 10:
+                    curves.append(np.asarray(returns, dtype=np.float64))
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            mean = np.mean([c[:n] for c in curves], axis=0)
+            tenth = max(1, n // 10)
+            per_seed_curves.append(_curve(mean.tolist()))
+            first.append(float(mean[:tenth].mean()))
+            last.append(float(mean[-tenth:].mean()))
+            goals = max(goals, len(curves))
+        if per_seed_curves:
+            kinds[kind] = {"curve_per_seed": per_seed_curves, "first_tenth": first, "last_tenth": last,
+                           "goals": goals, "seeds": len(per_seed_curves)}
+    return kinds
+
+
 def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str | None = None,
             episodes_per_seed: int = EPISODES_PER_SEED, seeds: Sequence[int] | None = None,
             progress: Callable[[str], None] | None = None) -> dict[str, Path]:
@@ -317,17 +367,29 @@ def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str
     written: dict[str, Path] = {}
     aliased: dict[str, list[int]] = {}
     for key in keys:
-        spec = SCENARIOS[key]
-        if spec.env not in present:
+        env = TRAINING.get(key) or SCENARIOS[key].env
+        if env not in present:
             continue
-        if spec.env not in aliased:
-            aliased[spec.env] = alias_training_seeds(store, spec.env, plan=plan)
-        found = aliased[spec.env]
+        if env not in aliased:
+            aliased[env] = alias_training_seeds(store, env, plan=plan)
+        found = aliased[env]
         use = [s for s in (seeds if seeds is not None else found) if s in found]
         if len(use) < 2:
             if progress:
                 progress(f"{key}: {len(use)} training seed(s) in the store; the protocol needs two or more")
             continue
+        if key in TRAINING:
+            kinds = measure_training(store, env, use)
+            if not kinds:
+                continue
+            path = out_dir / f"{key}.json"
+            path.write_text(json.dumps({
+                "format": FORMAT, "scenario": key, "env": env, "training_seeds": list(use), "plan": plan,
+                "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": _commit(),
+                "training": training_cost(store, env, use, plan), "kinds": kinds}, indent=1) + "\n")
+            written[key] = path
+            continue
+        spec = SCENARIOS[key]
         methods, missing = available_methods(store, spec, use)
         if not methods:
             continue
@@ -383,6 +445,9 @@ class Verdict:
 
 
 def _values(figures: dict[str, Any], method: str, metric: str) -> list[float] | None:
+    if metric.endswith("_return") and "kinds" in figures:  # Fig. 5: <kind>_return, first/last tenth
+        kind = figures["kinds"].get(metric.removesuffix("_return"))
+        return None if kind is None else [float(v) for v in kind[method]]
     if metric == "gi":  # method is gi_bin_<k> of the entropy method's curve
         entry = figures["methods"].get("entropy", {})
         if "gi_hits_per_seed" not in entry:
@@ -400,6 +465,8 @@ def judge(claim: Claim, figures: dict[str, Any] | None) -> Verdict:
         return Verdict(claim, stats.NOT_MEASURED, why="no figures file for this scenario")
     a, b = _values(figures, claim.a, claim.metric), _values(figures, claim.b, claim.metric)
     if a is None or b is None:
+        if "kinds" in figures:
+            return Verdict(claim, stats.NOT_MEASURED, why=f"no {claim.metric} curves in the store")
         lacking = claim.b if a is not None else claim.a
         name = "entropy" if claim.metric == "gi" else lacking
         why = figures.get("missing_methods", {}).get(name, f"{name} was not evaluated")
@@ -412,7 +479,8 @@ def judge(claim: Claim, figures: dict[str, Any] | None) -> Verdict:
         test = stats.welch(a, b)
     verdict = stats.verdict(test, claim.expected) if test.test == "tost" or claim.expected != "equal" \
         else stats.NOT_MEASURED
-    method_entry = figures["methods"].get("entropy" if claim.metric == "gi" else claim.a, {})
+    method_entry = {} if "kinds" in figures else figures["methods"].get(
+        "entropy" if claim.metric == "gi" else claim.a, {})
     return Verdict(claim, verdict, a=stats.mean_ci(a).to_dict(), b=stats.mean_ci(b).to_dict(),
                    test=test.to_dict(), episodes=int(method_entry.get("episodes", 0)),
                    seeds=len(figures["training_seeds"]))
@@ -421,7 +489,7 @@ def judge(claim: Claim, figures: dict[str, Any] | None) -> Verdict:
 def load_figures(figures_dir: Path) -> dict[str, dict[str, Any]]:
     """Every scenario's figures file in ``figures_dir``, by scenario key."""
     out = {}
-    for key in SCENARIOS:
+    for key in (*TRAINING, *SCENARIOS):
         path = figures_dir / f"{key}.json"
         if path.exists():
             data = json.loads(path.read_text())
@@ -448,7 +516,8 @@ def _fmt_p(test: dict[str, Any] | None) -> str:
 
 METRIC_NAMES = {"focal_completed": "focal completion", "others_completed": "others' completion",
                 "focal_reward": "focal reward", "team_reward": "team reward", "steps": "episode steps",
-                "gi": "GI accuracy"}
+                "gi": "GI accuracy", "task_return": "task learners' return",
+                "interaction_return": "interaction learners' return"}
 
 
 def render(figures_dir: Path, out: Path) -> list[Verdict]:
@@ -477,8 +546,10 @@ def render(figures_dir: Path, out: Path) -> list[Verdict]:
     for v in verdicts:
         c = v.claim
         a_name = "entropy" if c.metric == "gi" else c.a
-        label_a = f"{c.a.replace('gi_bin_', 'bin ')}" if c.metric == "gi" else a_name
-        label_b = f"{c.b.replace('gi_bin_', 'bin ')}" if c.metric == "gi" else c.b
+        label_a = c.a.replace("gi_bin_", "bin ").replace("_", " ") if c.metric == "gi" or \
+            c.figure == "5" else a_name
+        label_b = c.b.replace("gi_bin_", "bin ").replace("_", " ") if c.metric == "gi" or \
+            c.figure == "5" else c.b
         if v.verdict == stats.NOT_MEASURED:
             cells = ["–", "–", "–", f"not measured: {v.why}"]
         else:
@@ -511,6 +582,13 @@ def render(figures_dir: Path, out: Path) -> list[Verdict]:
                 lines.append(f"- `{key}`: not measured (no figures file).")
                 continue
             training = f.get("training", {})
+            if "kinds" in f:
+                kinds = ", ".join(f"{k}: {v['goals']} goals × {v['seeds']} seeds"
+                                  for k, v in f["kinds"].items())
+                lines.append(f"- `{key}`: {len(f['training_seeds'])} training seeds ({kinds}); training "
+                             f"{training.get('cpu_hours', '?')} CPU-h; commit {f['commit'][:7]}, "
+                             f"{f['when']}.")
+                continue
             lines.append(
                 f"- `{key}`: {len(f['training_seeds'])} training seeds, {f['episodes']:,} episodes "
                 f"({f['episodes_per_seed_per_combination']} per combination per seed per method), "
@@ -554,7 +632,9 @@ def _charts(figures: dict[str, dict[str, Any]], out_dir: Path) -> dict[str, Path
         fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.4), squeeze=False)
         for ax, key in zip(axes[0], present, strict=True):
             f = figures[key]
-            if number == "9":
+            if number == "5":
+                _training_curves(ax, f)
+            elif number == "9":
                 _gi_curve(ax, f)
             else:
                 _bars(ax, f, _BARS[number], number)
@@ -586,6 +666,19 @@ def _bars(ax: Any, f: dict[str, Any], metrics: tuple[str, ...], number: str) -> 
     ax.set_ylabel(METRIC_NAMES[metrics[0]] if len(metrics) == 1 else "completion rate", fontsize=8)
 
 
+def _training_curves(ax: Any, f: dict[str, Any]) -> None:
+    """Fig. 5: the return over training, mean over seeds, their standard deviation shaded."""
+    for kind, entry in f["kinds"].items():
+        curves = np.array(entry["curve_per_seed"])
+        xs = (np.arange(curves.shape[1]) + 0.5) / curves.shape[1]
+        mean, sd = curves.mean(axis=0), curves.std(axis=0)
+        ax.plot(xs, mean, label=kind)
+        ax.fill_between(xs, mean - sd, mean + sd, alpha=0.25)
+    ax.set_xlabel("fraction of training episodes", fontsize=8)
+    ax.set_ylabel("episode return (mean over goals)", fontsize=8)
+    ax.legend(frameon=False, fontsize=7)
+
+
 def _gi_curve(ax: Any, f: dict[str, Any]) -> None:
     entry = f["methods"].get("entropy", {})
     if "gi_hits_per_seed" not in entry:
@@ -604,7 +697,7 @@ def _gi_curve(ax: Any, f: dict[str, Any]) -> None:
 def figure_scenarios(figure: str) -> tuple[str, ...]:
     """The scenarios figure ``figure`` needs (``all``: every scenario)."""
     if figure == "all":
-        return tuple(SCENARIOS)
+        return (*TRAINING, *SCENARIOS)
     if figure not in FIGURES:
         raise ValueError(f"unknown figure {figure!r}; the paper's figures measured here: "
                          f"{', '.join(sorted(FIGURES, key=int))} (or all)")

@@ -73,9 +73,13 @@ def particle_seed_store(path: Any, seeds: tuple[int, ...], combos: tuple[tuple[s
     for seed in seeds:
         meta: dict[str, object] = {"seed": seed, "plan": {"name": plan},
                                    "summary": {"wall_time_s": 36.0}}
+        # Training curves: the task learners' return rises by 2 over 20 episodes, the interaction
+        # learners' stays flat (up to the seed's noise).
+        rising = {"curves": {"episode_return": [seed * 0.01 + 0.1 * e for e in range(20)]}}
+        flat = {"curves": {"episode_return": [(-1) ** (e + seed) * 0.05 for e in range(20)]}}
         for i, goal in enumerate(goals):
-            register_random_particle(store, "task", goal, 1000 * seed + i, meta)
-            register_random_particle(store, "interaction", goal, 1000 * seed + 100 + i, meta)
+            register_random_particle(store, "task", goal, 1000 * seed + i, meta | rising)
+            register_random_particle(store, "interaction", goal, 1000 * seed + 100 + i, meta | flat)
         register_random_particle(store, "goal_inference", "", 1000 * seed + 200, meta)
         for j, combo in enumerate(combos):
             name = "+".join(combo)

@@ -147,7 +147,7 @@ def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> 
     assert "| 11 | particle-2 | entropy weighting beats equal weighting" in text
     assert "figures/paper/" in text and "](results/fig-7.png)" in text
     assert (tmp_path / "docs" / "results" / "fig-9.png").stat().st_size > 1000
-    assert json.loads((figures / "verdicts.json").read_text())[0]["claim"]["figure"] == "7"
+    assert json.loads((figures / "verdicts.json").read_text())[0]["claim"]["figure"] == "5"
 
 
 def test_the_command_measures_a_figure_and_refuses_bad_input(tmp_path: Path) -> None:
@@ -172,12 +172,33 @@ def test_the_command_measures_a_figure_and_refuses_bad_input(tmp_path: Path) -> 
 
 def test_every_claim_names_a_known_scenario_and_methods() -> None:
     for c in paper.CLAIMS:
+        if c.figure == "5":
+            assert c.scenario in paper.TRAINING and c.metric in ("task_return", "interaction_return")
+            continue
         spec = paper.SCENARIOS[c.scenario]
         if c.metric != "gi":
             assert {c.a, c.b} <= set(spec.methods), c
         assert c.expected in ("greater", "less", "equal") and (c.expected != "equal" or c.margin)
-    assert set(paper.FIGURES) == {"7", "8", "9", "10", "11"}
-    assert paper.figure_scenarios("all") == tuple(paper.SCENARIOS)
+    assert set(paper.FIGURES) == {"5", "7", "8", "9", "10", "11"}
+    assert paper.figure_scenarios("all") == (*paper.TRAINING, *paper.SCENARIOS)
+
+
+def test_fig5_tests_the_training_curves_of_every_seed(tmp_path: Path) -> None:
+    store = particle_seed_store(tmp_path, (0, 1, 2), COMBOS[:1])
+    figures = tmp_path / "fig"
+    written = paper.measure(store, paper.figure_scenarios("5"), figures)
+    store.close()
+    assert list(written) == ["training-particle"]
+    data = json.loads(written["training-particle"].read_text())
+    task = data["kinds"]["task"]
+    assert task["goals"] == 2 and task["seeds"] == 3 and len(task["curve_per_seed"][0]) == 20
+    # seed 1: episodes 0-1 average 0.01 + 0.05, episodes 18-19 average 0.01 + 1.85
+    assert task["first_tenth"][1] == pytest.approx(0.06) and task["last_tenth"][1] == pytest.approx(1.86)
+    verdicts = {v.claim.metric: v for v in paper.render(figures, tmp_path / "docs" / "results.md")
+                if v.claim.scenario == "training-particle"}
+    assert verdicts["task_return"].verdict == stats.REPRODUCED
+    assert verdicts["interaction_return"].verdict == stats.NOT_REPRODUCED
+    assert (tmp_path / "docs" / "results" / "fig-5.png").exists()
 
 
 def test_independent_partners_replace_the_next_seeds_where_a_scenario_asks(tmp_path: Path) -> None:
