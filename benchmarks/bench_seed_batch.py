@@ -135,7 +135,7 @@ def _peak_rss_of_ten_cooking_seeds() -> int:
 
 COOKING_PLAN_SECONDS_PER_SEED = {"task": 21140, "interaction": 6593, "goal_inference": 2.4, "joint": 3938}
 """The job wall times of ``trainer/plans/cooking.toml`` for one seed, summed per kind, each job on
-about one core (docs/training-report.md, "The full plan's cost")."""
+about one core (docs/reports/2026-12-training-sittings.md, "The full plan's cost")."""
 
 
 def _projection(speedup: float) -> dict[str, Any]:

@@ -48,4 +48,4 @@ def test_the_import_contracts_hold() -> None:
         pytest.skip("import-linter (the dev extra) is not installed")
     done = subprocess.run([lint], capture_output=True, text=True, cwd=TESTS.parent, timeout=300)
     assert done.returncode == 0, done.stdout[-3000:]
-    assert "Contracts: 4 kept, 0 broken." in done.stdout
+    assert "Contracts: 5 kept, 0 broken." in done.stdout

@@ -4,7 +4,7 @@ An interaction policy is paid ``I_t = r^j_t + V^j_g(s_{t+1}) − V^j_g(s_t)`` (`
 with ``V^j_g`` the critic of the partner's task policy. That critic was fitted on the states its
 own task training visited; the interaction scenario brings states it never saw (in the split
 kitchen, an ingredient the partner cannot reach, later lying on the shared counter), and there its
-values are extrapolation. ``trainer.critic_check`` found a ``bread_carrot`` critic valuing the
+values are extrapolation. ``experiments.critic_check`` found a ``bread_carrot`` critic valuing the
 handover state 1.9 *below* the unreachable one, and the interaction policy trained on it learnt
 not to help.
 

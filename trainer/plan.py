@@ -6,7 +6,8 @@ interaction policies and the joint baseline read task policies, so they wait for
 has a *fingerprint* (a hash of the plan's name, the job and every setting that shapes its result,
 including its inputs' fingerprints); a job whose fingerprint is already in the store's metadata is
 skipped and its version reused, which is how an interrupted plan resumes. The format is documented
-in ``docs/training.md``; ``trainer/plans/`` holds the plans.
+in ``docs/training.md``; ``trainer/plans/`` holds the plans shipped with the package, and
+``experiments/plans/`` the plans of experiments (not shipped).
 
 Executors are the seam for running elsewhere: anything with ``submit(job, ctx) -> Future`` and
 ``shutdown()`` can run the graph (:class:`InlineExecutor` in this process, :class:`LocalExecutor`

@@ -61,11 +61,13 @@ def test_every_shipped_plan_parses_into_the_papers_graph() -> None:
 
 
 def test_every_plan_file_in_the_repo_parses() -> None:
-    plans = sorted((ROOT / "trainer" / "plans").glob("*.toml"))
-    assert {p.stem for p in plans} >= {"cooking", "cooking-short", "particle", "particle-scaling", "foraging"}
-    for path in plans:
+    shipped = sorted((ROOT / "trainer" / "plans").glob("*.toml"))
+    experiments = sorted((ROOT / "experiments" / "plans").glob("*.toml"))
+    assert {p.stem for p in shipped} >= {"cooking", "particle", "particle-scaling", "foraging"}
+    assert {p.stem for p in experiments} >= {"cooking-short", "cooking-zoo", "cooking-paper-pair"}
+    for path in shipped + experiments:
         assert load_plan(path).jobs
-    short = load_plan(ROOT / "trainer" / "plans" / "cooking-short.toml")
+    short = load_plan(ROOT / "experiments" / "plans" / "cooking-short.toml")
     task = next(j for j in short.jobs if j.kind == "task")
     assert task.episodes == 400 and task.ppo["entropy_anneal_steps"] == 267  # two thirds, as 4000 of 6000
 

@@ -1,4 +1,6 @@
-"""The figures of ``docs/training-report.md``, drawn from ``trainer.evaluate_training``'s JSON.
+"""The figures of the training sittings' report, drawn from ``experiments.evaluate_training``'s JSON.
+
+The report is ``docs/reports/2026-12-training-sittings.md``; the figures:
 
 - ``gi_accuracy.png``: goal-inference accuracy by tenth of normalised episode time, per environment,
   against chance (the paper's Fig. 9).
@@ -6,7 +8,7 @@
   one interaction policy per goal, plus the GI model), against what a joint learner needs to cover
   every goal combination of a team (one run per combination), from measured job times.
 
-Run: ``python -m trainer.report_figures --eval ENV=JSON ... --scaling JSON --out docs/figures``.
+Run: ``python -m experiments.report_figures --eval ENV=JSON ... --scaling JSON --out docs/figures``.
 """
 
 from __future__ import annotations

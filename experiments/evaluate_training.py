@@ -1,4 +1,6 @@
-"""A small evaluation of what a plan trained (the figures of ``docs/training-report.md``).
+"""A small evaluation of what a plan trained (the figures of the training sittings' report).
+
+The report is ``docs/reports/2026-12-training-sittings.md``.
 
 Not the batch-evaluation client (that is ``coexist evaluate``, another piece of work): this reads a
 plan's versions from the store — the same ones a rerun of the plan would skip to — and measures
@@ -14,7 +16,7 @@ plan's versions from the store — the same ones a rerun of the plan would skip 
 - **cost**: each job's wall time and env steps from its version's metadata, abandoned restart
   attempts and the critic calibration included.
 
-Run: ``python -m trainer.evaluate_training PLAN --database-url URL --artifact-root DIR --out JSON``.
+Run: ``python -m experiments.evaluate_training PLAN --database-url URL --artifact-root DIR --out JSON``.
 """
 
 from __future__ import annotations

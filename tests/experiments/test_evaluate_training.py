@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from experiments.evaluate_training import evaluate_plan, main
 from policy_store.store import PolicyStore
-from trainer.evaluate_training import evaluate_plan, main
 from trainer.plan import InlineExecutor, load_plan, run_plan
 
 TINY = Path(__file__).resolve().parents[2] / "trainer" / "plans" / "tiny.toml"
@@ -49,7 +49,7 @@ def test_the_tiny_plans_policies_are_evaluated_reproducibly(tmp_path: Path) -> N
 def test_a_jobs_cost_counts_its_abandoned_attempts_and_its_critic_calibration() -> None:
     from types import SimpleNamespace
 
-    from trainer.evaluate_training import _cost
+    from experiments.evaluate_training import _cost
 
     summary = {"wall_time_s": 100.0, "env_steps": 1000, "final_mean_return": 1.0,
                "final_completion_rate": 0.9}
@@ -68,7 +68,7 @@ def test_a_jobs_cost_counts_its_abandoned_attempts_and_its_critic_calibration() 
 def test_cooking_episodes_report_how_far_they_got() -> None:
     import numpy as np
 
-    from trainer.evaluate_training import _run_episodes
+    from experiments.evaluate_training import _run_episodes
     from trainer.views import task_view
 
     view, _ = task_view("cooking", "bread_tomato", {"max_steps": 60})
@@ -84,10 +84,10 @@ def test_the_task_weight_blending_would_give_is_measured_along_the_policys_own_e
         tmp_path: Path) -> None:
     import numpy as np
 
+    from experiments.evaluate_training import _network, _run_episodes, evaluate_task
     from policy_store.artifacts import encode_safetensors
     from policy_store.networks import init_tensors, paper_spec, parse_spec
     from trainer import envs
-    from trainer.evaluate_training import _network, _run_episodes, evaluate_task
     from trainer.fast import PolicyActor
     from trainer.views import task_view
 

@@ -7,13 +7,14 @@ pair of states that differ only in where the helped ingredient lies — on a cou
 agent reaches (where the scenario puts it), or moved onto a free shared counter (x = 3, where a
 helper would put it) — and compares the critic's values.
 
-    .venv/bin/python -m trainer.critic_check cooking/task/bread_carrot@1 \\
+    .venv/bin/python -m experiments.critic_check cooking/task/bread_carrot@1 \\
         --database-url sqlite:///runs/cooking/store.db --artifact-root runs/cooking/artifacts
 
 A critic trained only on layouts where everything is reachable never saw the first kind of
-state; docs/training-report.md has what this found. ``--calibrate`` applies the remedy interaction
-jobs apply (``trainer.calibration``: the critic fitted on Monte-Carlo returns of its own frozen
-policy's interaction episodes, the left agent still or acting at random) and checks again.
+state; docs/reports/2026-12-training-sittings.md has what this found. ``--calibrate`` applies
+the remedy interaction jobs apply (``trainer.calibration``: the critic fitted on Monte-Carlo
+returns of its own frozen policy's interaction episodes, the left agent still or acting at random)
+and checks again.
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from experiments.critic_check import handover_pairs, handover_values
 from policy_store.networks import init_tensors, paper_spec, parse_spec
-from trainer.critic_check import handover_pairs, handover_values
 from trainer.fast import FastNetwork
 
 
