@@ -75,11 +75,12 @@ def run(zoo: Path, episodes: int, seed: int) -> dict[str, Any]:
             test = stats.welch(_column(played["stays"], method, metric),
                                _column(played["leaves"], method, metric))
             out["tests"][f"{method}: stays − leaves, {metric}"] = test.to_dict()
-    for name in VARIANTS:  # blending against the task policy alone, per variant
-        for metric in ("others_completed", "team_reward"):
-            test = stats.welch(_column(played[name], "entropy", metric),
-                               _column(played[name], "task", metric))
-            out["tests"][f"{name}: entropy − task, {metric}"] = test.to_dict()
+    for name in VARIANTS:  # blending against the task policy alone and against equal weights
+        for other in ("task", "equal"):
+            for metric in ("others_completed", "focal_completed", "team_reward"):
+                test = stats.welch(_column(played[name], "entropy", metric),
+                                   _column(played[name], other, metric))
+                out["tests"][f"{name}: entropy − {other}, {metric}"] = test.to_dict()
     # How much of a step the task policy keeps under entropy blending (w_t), per variant.
     out["mean_task_weight"] = {name: float(np.nanmean(_column(played[name], "entropy", "mean_task_weight")))
                                for name in VARIANTS}
