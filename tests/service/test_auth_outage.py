@@ -120,18 +120,23 @@ def test_a_hung_database_costs_the_step_that_needs_it_a_503_not_the_server(
             thread = threading.Thread(target=needs_the_store)
             thread.start()
             time.sleep(0.2)
-            worst = 0.0
+            worst, answered_meanwhile = 0.0, 0
             while thread.is_alive():  # meanwhile: health and loaded policies answer at once
                 t = time.monotonic()
                 assert client.get("/healthz").status_code == 200
                 assert _act(client, "").status_code == 200
                 worst = max(worst, time.monotonic() - t)
+                answered_meanwhile += thread.is_alive()  # both answered, the step still waiting
             thread.join()
             assert slow["response"].status_code == 503, slow["response"].text
             assert "did not answer within 3 s" in slow["response"].json()["detail"]
-            # a loop that waited on the database would hold these for the step's whole 3 s; on a
-            # loaded 2-core machine an answer can still take a few hundred milliseconds
-            assert 2.9 <= slow["s"] < 8.0 and worst < 1.5, (slow["s"], worst)
+            # The step waited its 3 s, and no more than that by far (the bound is for liveness).
+            assert 2.9 <= slow["s"] < 30.0, slow["s"]
+            # A loop that waited on the database would hold health and the loaded policies' steps
+            # until the step's 3 s were up: no pair of them would be answered while it waits.
+            # Measured here: 500-650 pairs (the slowest pair 0.04 s); 10 leaves room for a
+            # machine many times busier without counting time.
+            assert answered_meanwhile >= 10, (answered_meanwhile, worst)
             proxy.restore()
     finally:
         engine.stop()
@@ -146,7 +151,9 @@ def test_known_tokens_keep_working_while_the_database_hangs(
     _, known = store.create_token(f"robot-{time.monotonic_ns()}", ["infer"], actor="op")
     _, never_used = store.create_token(f"spare-{time.monotonic_ns()}", ["infer"], actor="op")
     engine = Engine(store, ServiceSettings(reload_interval_s=0.2))
-    settings = ServiceSettings(token_cache_s=0.2, require_infer_token=True, store_wait_s=2.0)
+    # A step that waited for the store would take its whole 5 s wait; one answered from the cache
+    # takes milliseconds (measured: the slowest 0.2 s). The 5 s keep the two far apart.
+    settings = ServiceSettings(token_cache_s=0.2, require_infer_token=True, store_wait_s=5.0)
     try:
         with TestClient(create_app(engine, settings)) as client:
             assert _act(client, known).status_code == 200
@@ -159,10 +166,10 @@ def test_known_tokens_keep_working_while_the_database_hangs(
                 worst = max(worst, time.monotonic() - t)
                 time.sleep(0.02)
             assert set(statuses) == {200}, statuses
-            assert worst < 1.0, worst  # none waited for the store (its wait is 2 s)
+            assert worst < 4.0, worst  # none waited for the store (its wait is 5 s)
             t = time.monotonic()
             assert _act(client, never_used).status_code == 503  # cannot be checked: retry
-            assert time.monotonic() - t >= 1.9
+            assert time.monotonic() - t >= 4.9  # this one did wait for the store
             proxy.restore()
             _revoked_takes_effect(store, client, known, within_s=20.0)  # hung connections give up first
     finally:

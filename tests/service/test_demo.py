@@ -3,6 +3,7 @@ the byte it tampers with on purpose."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -25,13 +26,22 @@ def test_demo_runs_and_leaves_an_inspectable_store(
     out = capsys.readouterr().out
     store = PolicyStore.open(f"sqlite:///{tmp_path / 'demo' / 'store.sqlite'}",
                              str(tmp_path / "demo" / "artifacts"))
-    # The tour registers two versions after whatever the zoo brought, moves "staging" to the
-    # second, then tampers with it; "production" (what the episode is served from) is untouched.
+    # The zoo brings its trained cooking/task/tomato_lettuce versions, one of them "production";
+    # the tour registers two more after them, moves "staging" to the second, then tampers with it.
+    zoo = json.loads((demo.ZOO / "manifest.json").read_text())
+    trained = [v for v in zoo["versions"] if v["ref"].startswith("cooking/task/tomato_lettuce@")]
+    zoo_production = [v for v in trained if "production" in v["aliases"]]
+    assert len(zoo_production) == 1, "the zoo ships a trained task policy for the robot's recipe"
     tampered = store.resolve("cooking/task/tomato_lettuce", "staging")
+    assert tampered.number == len(trained) + 2  # the tour's second registration
     assert f"registered {tampered.ref}" in out
     assert [ref for ref, _ in store.verify().problems] == [tampered.ref]
+    # "production" (what the episode is served from) is still the zoo's trained version: the
+    # tour's moves, its deprecation and its tampering left it alone.
     served = store.resolve("cooking/task/tomato_lettuce", "production")
-    assert served.number == tampered.number - 2 or served.number > tampered.number
+    assert served.number <= len(trained) and not served.deprecated
+    assert served.digest == zoo_production[0]["digest"]
+    assert served.metadata["imported_from"] == zoo_production[0]["ref"]
     assert re.search(r"checked \d+ versions: 1 problem\(s\)", out)  # the zoo's, plus the tour's
     lines = out.splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("step  action"))

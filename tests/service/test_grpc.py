@@ -7,7 +7,6 @@ import shutil
 import subprocess
 import sys
 import threading
-import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -241,24 +240,28 @@ def test_reflection_lists_the_services(client: GrpcClient) -> None:
     assert db.FindFileContainingSymbol("coexist.v1.Inference").name == "coexist/v1/inference.proto"
 
 
-class SlowEngine:
-    """The engine, with each batch taking ``delay`` seconds; ``started`` is set when one begins."""
+class HeldEngine:
+    """The engine, with each batch held until ``release`` is set; ``started`` is set when one
+    begins. What happens while a batch is in flight is then a matter of events, not of timing."""
 
-    def __init__(self, engine: Engine, delay: float) -> None:
-        self.engine, self.delay, self.started = engine, delay, threading.Event()
+    def __init__(self, engine: Engine) -> None:
+        self.engine, self.started, self.release = engine, threading.Event(), threading.Event()
 
     def act_batch(self, requests: Sequence[ActRequest]) -> list[ActResponse]:
         self.started.set()
-        time.sleep(self.delay)
+        self.release.wait(60)
         return self.engine.act_batch(requests)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.engine, name)
 
 
+GRACE_S = 15.0  # what the drain below may wait at most; it must end with the call instead
+
+
 def test_stop_reports_not_serving_then_drains_the_call_in_flight(engine: Engine) -> None:
-    slow = SlowEngine(engine, delay=0.6)
-    srv = ServerThread(slow)
+    held = HeldEngine(engine)
+    srv = ServerThread(held)
     try:
         with GrpcClient(srv.target, timeout=10) as client:
             health = health_pb2_grpc.HealthStub(client.channel)
@@ -271,22 +274,29 @@ def test_stop_reports_not_serving_then_drains_the_call_in_flight(engine: Engine)
             result: dict[str, Any] = {}
             call = threading.Thread(target=lambda: result.update(answer=client.act_batch([_request()])))
             call.start()
-            assert slow.started.wait(5)
-            check = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=0.3)
-            assert check.status == health_pb2.HealthCheckResponse.SERVING  # a batch does not block the loop
-            stopper = threading.Thread(target=srv.stop, args=(5.0,))
-            t0 = time.monotonic()
+            assert held.started.wait(30)
+            # A batch does not block the loop: health answers while the batch is held (it could
+            # not before the release, were the loop waiting on it).
+            check = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=10)
+            assert check.status == health_pb2.HealthCheckResponse.SERVING
+            assert call.is_alive() and "answer" not in result
+            stopper = threading.Thread(target=srv.stop, args=(GRACE_S,))
             stopper.start()
             assert next(watch).status == health_pb2.HealthCheckResponse.NOT_SERVING
             watch.cancel()
+            assert stopper.is_alive() and call.is_alive()  # draining: the held call is still on
+            held.release.set()
+            # It drained: the stop ended with the call, not at the end of the 15 s grace (the
+            # call ends within milliseconds of its release here).
+            stopper.join(5)
+            assert not stopper.is_alive(), f"the stop waited out the {GRACE_S:.0f} s grace"
             call.join(5)
-            stopper.join(10)
             assert_same(result["answer"][0], engine.act(_request()))
-            assert time.monotonic() - t0 < 4.0  # it drained, it did not wait out the grace
             with pytest.raises(GrpcCallError) as err:
                 client.act_request(_request())
             assert err.value.code is grpc.StatusCode.UNAVAILABLE
     finally:
+        held.release.set()
         srv.close()
 
 

@@ -57,7 +57,9 @@ def test_a_body_that_stops_arriving_is_a_408_within_its_time() -> None:
     sent, took = asyncio.run(_run([{"type": "http.request", "body": b"ab", "more_body": True}],
                                   then_wait=True, read_s=0.3))
     assert sent[0]["status"] == 408 and b"did not arrive within 0.3 s" in sent[1]["body"]
-    assert 0.25 < took < 2.0
+    # It waited its 0.3 s, and answered then, not after the sender's hour (nor the 10 s default):
+    # far above the 0.3 s measured, so that a busy machine does not fail it.
+    assert 0.25 < took < 5.0, took
 
 
 def test_a_client_that_leaves_mid_body_is_one_debug_line(caplog: pytest.LogCaptureFixture) -> None:

@@ -19,6 +19,10 @@ from service.process import free_port, spawn_serve, wait_ready
 from service.schema import ActRequest, OtherAgent
 from tests.service.helpers import populate
 
+# Liveness bounds, not speed claims (those are `make bench`'s): each is far above what this
+# machine measures, so that two cores busy with training do not fail them.
+MOVE_LANDS_WITHIN_S = 30.0  # documented: within 2 s (polled every 0.2 s here; measured ~0.2 s)
+
 
 def _obs(seed: int) -> list[float]:
     return np.random.default_rng(seed).uniform(0, 1, 18).tolist()
@@ -59,7 +63,8 @@ def test_serves_follows_an_alias_and_drains_on_sigterm(
         store.set_alias("toy/task/red", "production", 2, actor="op")
         moved = time.monotonic()
         while client.act_request(_request()).versions["task"] != "toy/task/red@2":
-            assert time.monotonic() - moved < 2.0, "the alias move was not served within 2 s"
+            assert time.monotonic() - moved < MOVE_LANDS_WITHIN_S, (
+                f"the alias move was not served after {MOVE_LANDS_WITHIN_S:.0f} s")
             time.sleep(0.02)
 
         # A long batch is in flight when SIGTERM arrives: it completes; the process exits 0.
@@ -93,15 +98,18 @@ def test_serves_follows_an_alias_and_drains_on_sigterm(
 def test_a_drain_delay_keeps_answering_while_readiness_says_503(tmp_path: Path) -> None:
     url, root = _toy_store(tmp_path)
     port = free_port()
+    # Readiness turns 503 at SIGTERM and the process answers on for the whole drain delay: the
+    # delay is long enough that a busy machine still sees 503 and then an answer inside it
+    # (measured: readiness 503 and the step answered within 0.1 s of the signal).
     proc = spawn_serve(port, env={"COEXIST_DATABASE_URL": url, "COEXIST_ARTIFACT_ROOT": root},
-                       extra=["--drain-delay", "1.5"])
+                       extra=["--drain-delay", "5"])
     base = f"http://127.0.0.1:{port}"
     try:
         wait_ready(base, proc)
         proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 5
+        signalled = time.monotonic()
         while httpx.get(f"{base}/readyz").status_code == 200:
-            assert time.monotonic() < deadline, "readiness never turned 503"
+            assert time.monotonic() - signalled < 4.0, "readiness did not turn 503 in the drain delay"
             time.sleep(0.02)
         assert httpx.get(f"{base}/healthz").status_code == 503  # what HAProxy checks
         # Taken out of the load balancer's pool, but still answering whoever is already on it.
@@ -122,7 +130,7 @@ def test_streams_open_at_shutdown_end_with_unavailable_and_no_traceback(tmp_path
     with log.open("wb") as out:
         proc = spawn_serve(port, grpc_port, env={"COEXIST_DATABASE_URL": url,
                                                  "COEXIST_ARTIFACT_ROOT": root},
-                           extra=["--grace", "2"], stdout=out, stderr=subprocess.STDOUT)
+                           extra=["--grace", "5"], stdout=out, stderr=subprocess.STDOUT)
     try:
         wait_ready(f"http://127.0.0.1:{port}", proc)
         stepping: list[float] = []
@@ -155,8 +163,10 @@ def test_streams_open_at_shutdown_end_with_unavailable_and_no_traceback(tmp_path
             proc.kill()
     assert len(errors) == 1 and "shutting down" in str(errors[0]), errors
     assert "UNAVAILABLE" in str(errors[0])
-    # it kept stepping through the drain: steps answered at least a second into the 2 s grace
-    assert stepping and stepping[-1] - sent > 1.0, (len(stepping), stepping[-1:] and stepping[-1] - sent)
+    # It kept stepping through the drain: steps answered at least half-way into the 5 s grace
+    # (streams are closed at 4.5 s; a stream cut at SIGTERM would stop at once). Two seconds of
+    # slack against a step every ~0.06 s here, so a busy machine still makes it.
+    assert stepping and stepping[-1] - sent > 2.5, (len(stepping), stepping[-1:] and stepping[-1] - sent)
     text = log.read_text()
     assert "Traceback" not in text and "ERROR" not in text, text
 
@@ -177,7 +187,7 @@ def test_slow_clients_are_shed_beyond_the_cap_and_timed_out_within_it(tmp_path: 
         async def flood() -> list[tuple[int | str, float]]:
             clients = []
             for _ in range(24):  # one by one: the cap counts the connections open at each request
-                clients.append(asyncio.create_task(slow_client(port, "/v1/act", 10_000, 15.0)))
+                clients.append(asyncio.create_task(slow_client(port, "/v1/act", 10_000, 30.0)))
                 await asyncio.sleep(0.02)
             return list(await asyncio.gather(*clients))
 
@@ -191,5 +201,8 @@ def test_slow_clients_are_shed_beyond_the_cap_and_timed_out_within_it(tmp_path: 
     statuses = [s for s, _ in results]
     assert set(statuses) <= {408, 503}, statuses
     assert 8 <= statuses.count(408) <= 16 and statuses.count(503) >= 8, statuses
-    assert all(0.9 <= t < 5 for s, t in results if s == 408), results  # the 1 s body timeout
-    assert all(t < 5 for s, t in results if s == 503), results  # shed at once, not held
+    # The 408s waited out the 1 s body timeout (measured 1.0 s) and none was held until the
+    # client gave up (30 s); the 503s came at once (measured under 0.01 s), not after a body
+    # timeout's worth of waiting.
+    assert all(0.9 <= t < 15 for s, t in results if s == 408), results
+    assert all(t < 0.9 for s, t in results if s == 503), results

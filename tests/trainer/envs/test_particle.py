@@ -284,8 +284,18 @@ def test_missing_or_extra_actions_are_rejected() -> None:
 
 
 def test_numpy_integer_actions_are_accepted() -> None:
-    env = started()
-    env.step({"agent_0": np.int64(1), "agent_1": np.array(2)})
+    """A numpy integer (or 0-d array) action moves an agent as the same plain int does."""
+    env = started(goals=["a0", "a0"])
+    env.set_state([[0.5, 0.5], [0.3, 0.3]])
+    _, rewards, _, _, _ = env.step({"agent_0": np.int64(RIGHT), "agent_1": np.array(DOWN)})
+    # From rest: v' = 2.5·0.1·direction, p' = p + 0.1 v' (as in the by-hand dynamics test).
+    np.testing.assert_allclose(env.velocities, [[0.25, 0.0], [0.0, 0.25]])
+    np.testing.assert_allclose(env.positions, [[0.525, 0.5], [0.3, 0.325]])
+    plain = started(goals=["a0", "a0"])
+    plain.set_state([[0.5, 0.5], [0.3, 0.3]])
+    _, plain_rewards, _, _, _ = plain.step({"agent_0": RIGHT, "agent_1": DOWN})
+    np.testing.assert_array_equal(env.positions, plain.positions)
+    assert rewards == plain_rewards
 
 
 @pytest.mark.parametrize(
