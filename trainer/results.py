@@ -259,7 +259,8 @@ def _commit() -> str:
 
 def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str | None) -> dict[str, Any]:
     """CPU-hours of the training seeds' versions (every restart attempt and calibration counted),
-    from their metadata: each job ran on one core."""
+    from their metadata: each job ran on one core, and the seeds of a seed batch shared one
+    process, so a batched version's wall time is divided by its batch's size."""
     total, versions = 0.0, 0
     by_kind: dict[str, float] = {}
     for policy in store.list_policies(env=env):
@@ -272,7 +273,8 @@ def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str 
             if plan is not None and (meta.get("plan") or {}).get("name") != plan:
                 continue
             cost = meta.get("training_cost") or meta.get("summary") or {}
-            wall = float(cost.get("wall_time_s") or 0.0)
+            batch = int((meta.get("seed_batch") or {}).get("size") or 1)
+            wall = float(cost.get("wall_time_s") or 0.0) / max(batch, 1)
             wall += float((meta.get("critic_calibration") or {}).get("wall_time_s") or 0.0)
             total += wall
             versions += 1
@@ -409,7 +411,6 @@ def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str
             "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": _commit(),
             "wall_time_s": round(wall, 1), "episodes": len(results),
             "episodes_per_s": round(len(results) / wall, 1) if wall > 0 else None,
-            "training": training_cost(store, spec.env, use, plan),
             "methods": {m: _per_seed([r for r in results if r.method == m], use) for m in methods},
             "missing_methods": missing,
         }
@@ -570,18 +571,21 @@ def render(figures_dir: Path, out: Path) -> list[Verdict]:
         mine = [v for v in verdicts if v.claim.figure == number]
         measured = [v for v in mine if v.verdict != stats.NOT_MEASURED]
         held = sum(v.verdict == stats.REPRODUCED for v in measured)
-        overall = ("not measured" if not measured else "reproduced" if held == len(mine)
+        overall = ("not measured" if not measured else "reproduced" if held == len(measured)
                    else "reversed" if all(v.verdict == stats.REVERSED for v in measured)
                    else "not reproduced" if held == 0 else "partly reproduced")
+        unmeasured = len(mine) - len(measured)
         lines += [f"### Fig. {number}: {FIGURE_TITLES[number]}", "",
-                  f"Verdict: **{overall}** ({held} of {len(mine)} claims; "
-                  f"reproduce with `coexist results --figure {number}`).", ""]
+                  f"Verdict: **{overall}** ({held} of {len(measured)} measured claims reproduced"
+                  + (f"; {unmeasured} not measured" if unmeasured else "")
+                  + f"; reproduce with `coexist results --figure {number}`).", ""]
         for key in FIGURES[number]:
             f = figures.get(key)
             if f is None:
                 lines.append(f"- `{key}`: not measured (no figures file).")
                 continue
-            training = f.get("training", {})
+            env = TRAINING.get(key) or SCENARIOS[key].env
+            training = figures.get(f"training-{env}", {}).get("training", {})
             if "kinds" in f:
                 kinds = ", ".join(f"{k}: {v['goals']} goals × {v['seeds']} seeds"
                                   for k, v in f["kinds"].items())

@@ -77,8 +77,9 @@ def particle_seed_store(path: Any, seeds: tuple[int, ...], combos: tuple[tuple[s
         # learners' stays flat (up to the seed's noise).
         rising = {"curves": {"episode_return": [seed * 0.01 + 0.1 * e for e in range(20)]}}
         flat = {"curves": {"episode_return": [(-1) ** (e + seed) * 0.05 for e in range(20)]}}
+        batched = {"seed_batch": {"seeds": list(seeds), "size": 2}}  # two seeds shared a process
         for i, goal in enumerate(goals):
-            register_random_particle(store, "task", goal, 1000 * seed + i, meta | rising)
+            register_random_particle(store, "task", goal, 1000 * seed + i, meta | rising | batched)
             register_random_particle(store, "interaction", goal, 1000 * seed + 100 + i, meta | flat)
         register_random_particle(store, "goal_inference", "", 1000 * seed + 200, meta)
         for j, combo in enumerate(combos):

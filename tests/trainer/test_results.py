@@ -119,18 +119,22 @@ def test_verdicts_come_from_the_tests_over_training_seeds() -> None:
 def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> None:
     store = particle_seed_store(tmp_path, (0, 1, 2), COMBOS, without_joint={2: "d3+a4"})
     figures = tmp_path / "docs" / "figures" / "paper"
-    written = paper.measure(store, ["particle-2", "cooking-2"], figures, plan="particle",
-                            episodes_per_seed=3)
+    written = paper.measure(store, ["training-particle", "particle-2", "cooking-2"], figures,
+                            plan="particle", episodes_per_seed=3)
     store.close()
-    assert list(written) == ["particle-2"]  # the store has no cooking
+    assert list(written) == ["training-particle", "particle-2"]  # the store has no cooking
     data = json.loads(written["particle-2"].read_text())
     assert data["training_seeds"] == [0, 1, 2] and data["episodes_per_seed_per_combination"] == 1
     assert set(data["methods"]) == {"entropy", "equal", "task", "perfect_gi"}
     assert "training seed 2" in data["missing_methods"]["joint"]  # one seed lacks a joint learner
     assert data["episodes"] == 4 * 3 * 3 and data["methods"]["task"]["episodes"] == 9
     assert all(len(v) == 3 for v in data["methods"]["entropy"]["per_seed"].values())
-    versions = 3 * (6 * 2 + 1) + 3 + 3 + 2  # task + interaction per goal, GI; 8 joint learners
-    assert data["training"]["cpu_hours"] == pytest.approx(versions * 36.0 / 3600, abs=1e-3)
+    # CPU time from each version's wall time; a seed batch's (the task policies', 2 seeds a
+    # process) is shared: 3 seeds × (6 tasks × 18 s + 6 helpers × 36 s + GI 36 s) + 8 joints × 36 s.
+    cost = json.loads(written["training-particle"].read_text())["training"]
+    assert cost["cpu_hours"] == pytest.approx((3 * (6 * 18 + 6 * 36 + 36) + 8 * 36) / 3600, abs=1e-3)
+    assert cost["cpu_hours_by_kind"]["task"] == pytest.approx(3 * 6 * 18 / 3600, abs=1e-3)
+    assert "training" not in data
     hits = data["methods"]["entropy"]["gi_counts_per_seed"]
     assert [sum(h) for h in hits] == [3 * 50] * 3  # one guess a step, 50 steps, 3 episodes a seed
 
@@ -139,7 +143,7 @@ def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> 
     assert len(verdicts) == len(paper.CLAIMS)
     text = out.read_text()
     by_scenario = {v.claim.scenario for v in verdicts if v.verdict != stats.NOT_MEASURED}
-    assert by_scenario == {"particle-2"}
+    assert by_scenario == {"particle-2", "training-particle"}
     joint = [v for v in verdicts if v.claim.scenario == "particle-2" and "joint" in (v.claim.a, v.claim.b)]
     assert joint and all(v.verdict == stats.NOT_MEASURED and "training seed 2" in v.why for v in joint)
     measured = [v for v in verdicts if v.verdict != stats.NOT_MEASURED]
