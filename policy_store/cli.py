@@ -428,7 +428,9 @@ def token_revoke(name: Annotated[str, typer.Argument(help="The token's name.")],
 def export_cmd(
     out: Annotated[Path, typer.Argument(help="Directory to write the zoo to.")],
     env: Annotated[list[str] | None, typer.Option("--env", help="Only these environments.")] = None,
-    alias: Annotated[str, typer.Option(help="Export the versions this alias points at.")] = "production",
+    alias: Annotated[str, typer.Option(
+        help="Export the versions this alias points at; a glob ('seed-*') exports every matching "
+        "alias's.")] = "production",
     database_url: DatabaseOpt = None,
     artifact_root: ArtifactOpt = None,
 ) -> None:

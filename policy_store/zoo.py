@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass
+from fnmatch import fnmatchcase
 from pathlib import Path
 from typing import Any
 
@@ -34,11 +35,15 @@ class ImportReport:
 
 def export_zoo(store: PolicyStore, out: Path, *, envs: Iterable[str] | None = None,
                alias: str = "production") -> dict[str, Any]:
-    """Write the versions ``alias`` points at (and their lineage) for ``envs`` (default: all)."""
+    """Write the versions ``alias`` points at (and their lineage) for ``envs`` (default: all).
+
+    ``alias`` may be a glob (``seed-*``): every version an alias it matches points at is written,
+    e.g. all training seeds of a plan (``trainer.evaluate.alias_training_seeds``) at once.
+    """
     wanted = set(envs) if envs is not None else {e.name for e in store.list_environments()}
     chosen: dict[str, PolicyVersion] = {}
     for a in store.list_aliases():
-        if a.name == alias and a.policy.env in wanted and not a.version_deprecated:
+        if fnmatchcase(a.name, alias) and a.policy.env in wanted and not a.version_deprecated:
             v = store.get_version(f"{a.policy.name}@{a.version}")
             chosen[v.ref] = v
     pending = [p for v in chosen.values() for p in v.trained_against]

@@ -72,3 +72,22 @@ def test_cli_export_import(store: PolicyStore, tmp_path: Path, monkeypatch: pyte
     assert done.exit_code == 0 and "imported 1 versions (1 new)" in done.output
     missing = runner.invoke(app, ["store", "import", str(tmp_path / "nowhere")])
     assert missing.exit_code == 1 and "no readable manifest.json" in missing.output
+
+
+def test_a_glob_alias_exports_every_training_seed_at_once(store: PolicyStore, tmp_path: Path) -> None:
+    """`--alias 'seed-*'`: one export carries every seed's version of a policy forward."""
+    for seed in range(3):
+        store.register("toy", "task", "red", toy_weights(seed=10 + seed), toy_spec(), actor="t",
+                       aliases=[f"seed-{seed}"], metadata={"seed": seed})
+    store.register("toy", "task", "red", toy_weights(seed=20), toy_spec(), actor="t",
+                   aliases=["production"])
+    manifest = export_zoo(store, tmp_path / "seeds", alias="seed-*")
+    assert manifest["alias"] == "seed-*"
+    assert sorted(v["ref"] for v in manifest["versions"]) == ["toy/task/red@1", "toy/task/red@2",
+                                                              "toy/task/red@3"]
+    target = PolicyStore.open(f"sqlite:///{tmp_path / 'target.sqlite'}", str(tmp_path / "t-art"),
+                              check_schema=False)
+    target.upgrade()
+    assert import_zoo(target, tmp_path / "seeds", actor="importer").new == 3
+    assert [target.resolve("toy/task/red", f"seed-{s}").metadata["seed"] for s in range(3)] == [0, 1, 2]
+    target.close()
