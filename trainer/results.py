@@ -540,7 +540,9 @@ def render(figures_dir: Path, out: Path) -> list[Verdict]:
              "beside. Every figure is a mean over training seeds ± the half-width of a 95% Student-t "
              "interval over the per-seed means. Every verdict is a test over those per-seed means "
              "(α = 0.05): Welch's two-sample t-test for \"A beats B\" (*reversed*: significant the "
-             "other way), two one-sided Welch tests (TOST) for \"A and B tie within a margin\".", "",
+             "other way), two one-sided Welch tests (TOST) for \"A and B tie within a margin\". "
+             "Readings of these figures, with what was trained and run, are the dated reports in "
+             "`docs/reports/`.", "",
              "## Findings", "",
              "| fig. | scenario | claim | the paper | A | B | p | verdict |",
              "|---|---|---|---|---|---|---|---|"]
@@ -601,7 +603,8 @@ def render(figures_dir: Path, out: Path) -> list[Verdict]:
             for m, why in f.get("missing_methods", {}).items():
                 lines.append(f"  - {m} not evaluated: {why}.")
             link = f.get("entropy_and_steps")
-            if link is not None and number == "10":
+            if link is not None and number == "10" and link["rho"] is not None \
+                    and not math.isnan(link["rho"]):
                 lines.append(f"  - task-policy entropy against episode length (entropy blending, "
                              f"{link['n']} episodes): Spearman ρ = {link['rho']:.3f}, p = {link['p']:.2g}.")
         if number in charts:
