@@ -39,6 +39,7 @@ import trainer.ppo as ppo
 from benchmarks.common import clocked, write_result
 from policy_store.networks import paper_spec, parse_spec
 from trainer.fast import FastNetwork, sample_action
+from trainer.independent import sb3_model, task_gym
 from trainer.ppo import PPOConfig, train
 from trainer.views import task_view
 
@@ -52,60 +53,14 @@ EVAL_EPISODES = 100
 
 
 def _gym_env(env_name: str, goal: str, options: dict[str, Any]) -> Any:
-    """The learner's view as a gymnasium env, for SB3."""
-    import gymnasium
-
+    """The learner's view as a gymnasium env, for SB3 (trainer.independent's wrapper)."""
     view, _ = task_view(env_name, goal, options)
-
-    class LearnerGym(gymnasium.Env):
-        observation_space = gymnasium.spaces.Box(0.0, np.inf, view.observation_shape, np.float32)
-        action_space = gymnasium.spaces.Discrete(view.action_count)
-
-        def __init__(self) -> None:
-            self.episodes = 0
-
-        def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
-            return view.reset(seed=seed).copy(), {}
-
-        def step(self, action: Any) -> Any:
-            obs, reward, terminated, truncated, info = view.step(int(action))
-            if terminated or truncated:
-                self.episodes += 1
-            return obs.copy(), reward, terminated, truncated, info
-
-    return LearnerGym()
+    return task_gym(view)
 
 
 def _sb3_model(env: Any, config: PPOConfig, seed: int, conv: bool) -> Any:
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-
-    class Conv3x3(BaseFeaturesExtractor):
-        """One 3×3 'same' convolution, 16 channels, tanh, flattened: the paper's grid layer."""
-
-        def __init__(self, space: Any) -> None:
-            c, h, w = space.shape
-            super().__init__(space, features_dim=16 * h * w)
-            self.conv = torch.nn.Conv2d(c, 16, 3, padding=1)
-
-        def forward(self, x: Any) -> Any:
-            return torch.tanh(self.conv(x)).flatten(1)
-
-    from stable_baselines3.common.torch_layers import FlattenExtractor
-
-    policy_kwargs: dict[str, Any] = {
-        "net_arch": {"pi": [64, 64], "vf": [64, 64]},
-        "activation_fn": torch.nn.Tanh,
-        "share_features_extractor": False,
-        "features_extractor_class": Conv3x3 if conv else FlattenExtractor,
-        "optimizer_kwargs": {"weight_decay": config.weight_decay, "eps": 1e-5},
-    }
-    return PPO("MlpPolicy", env, learning_rate=config.learning_rate, n_steps=config.rollout_steps,
-               batch_size=config.minibatch_size, n_epochs=config.update_epochs, gamma=config.gamma,
-               gae_lambda=config.gae_lambda, clip_range=config.clip_coef, ent_coef=config.entropy_start,
-               vf_coef=config.value_coef, max_grad_norm=config.max_grad_norm, policy_kwargs=policy_kwargs,
-               seed=seed, device="cpu", verbose=0)
+    """SB3's PPO with the paper's networks and Table 1 (trainer.independent.sb3_model)."""
+    return sb3_model(env, config, seed, conv)
 
 
 def _run_sb3(env_name: str, goal: str, options: dict[str, Any], config: PPOConfig, steps: int,

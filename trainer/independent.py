@@ -35,7 +35,7 @@ PARTNER_ALIAS = "sb3"
 """The alias of the independently trained task policies."""
 
 
-def _gym(view: Any) -> Any:
+def task_gym(view: Any) -> Any:
     """A coexist task view as a gymnasium env, counting finished episodes."""
     import gymnasium
 
@@ -116,7 +116,7 @@ def train_partner(env_name: str, goal: str, *, episodes: int, seed: int, conv: b
     view, _ = task_view(env_name, goal, dict(options or {"n_agents": 1}))
     spec = paper_spec("task", view.observation_shape, action_count=view.action_count, conv=conv)
     use_conv = spec["networks"]["policy"]["architecture"] == "conv_mlp"
-    env = _gym(view)
+    env = task_gym(view)
     model = sb3_model(env, ppo, seed, use_conv)
 
     class Budget(BaseCallback):

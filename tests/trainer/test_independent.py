@@ -11,7 +11,7 @@ from helpers import particle_seed_store
 
 from policy_store.networks import paper_spec, parse_spec
 from trainer.fast import FastNetwork
-from trainer.independent import PARTNER_ALIAS, _gym, sb3_model, sb3_tensors, train_partners
+from trainer.independent import PARTNER_ALIAS, sb3_model, sb3_tensors, task_gym, train_partners
 from trainer.ppo import PPOConfig
 from trainer.views import task_view
 
@@ -21,7 +21,7 @@ from trainer.views import task_view
 def test_sb3_weights_map_onto_the_paper_network_with_equal_logits(env_name: str, goal: str,
                                                                    conv: bool) -> None:
     view, _ = task_view(env_name, goal, {"n_agents": 1})
-    model = sb3_model(_gym(view), PPOConfig(), seed=3, conv=conv)
+    model = sb3_model(task_gym(view), PPOConfig(), seed=3, conv=conv)
     spec = paper_spec("task", view.observation_shape, action_count=view.action_count, conv=conv)
     ours = FastNetwork(parse_spec(spec), sb3_tensors(model))
     rng = np.random.default_rng(0)
