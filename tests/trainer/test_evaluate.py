@@ -53,7 +53,8 @@ def test_summary_is_per_seed_means_with_a_t_interval(particle_store: PolicyStore
     per_seed = [np.mean([r.focal_reward for r in results if r.seed == s]) for s in (0, 1, 2)]
     got = summarize(results)["task"]["focal_reward"]
     assert got["mean"] == pytest.approx(float(np.mean(per_seed)))
-    assert got["ci95"] == pytest.approx(4.303 * float(np.std(per_seed, ddof=1)) / math.sqrt(3))
+    t975 = 4.302653  # Student's t, 2 degrees of freedom, 97.5th percentile
+    assert got["ci95"] == pytest.approx(t975 * float(np.std(per_seed, ddof=1)) / math.sqrt(3))
     stat = mean_ci([1.0, 2.0, 3.0])
     assert (stat["mean"], round(stat["ci95"], 3), stat["n"]) == (2.0, 2.484, 3)
     assert math.isnan(mean_ci([5.0])["ci95"])
