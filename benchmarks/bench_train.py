@@ -39,7 +39,7 @@ import trainer.ppo as ppo
 from benchmarks.common import clocked, write_result
 from policy_store.networks import paper_spec, parse_spec
 from trainer.fast import FastNetwork, sample_action
-from trainer.independent import sb3_model, task_gym
+from trainer.independent import sb3_model, sb3_schedule, task_gym
 from trainer.ppo import PPOConfig, train
 from trainer.views import task_view
 
@@ -58,30 +58,12 @@ def _gym_env(env_name: str, goal: str, options: dict[str, Any]) -> Any:
     return task_gym(view)
 
 
-def _sb3_model(env: Any, config: PPOConfig, seed: int, conv: bool) -> Any:
-    """SB3's PPO with the paper's networks and Table 1 (trainer.independent.sb3_model)."""
-    return sb3_model(env, config, seed, conv)
-
-
 def _run_sb3(env_name: str, goal: str, options: dict[str, Any], config: PPOConfig, steps: int,
              seed: int, conv: bool) -> tuple[float, Any]:
-    from stable_baselines3.common.callbacks import BaseCallback
-
     env = _gym_env(env_name, goal, options)
-    model = _sb3_model(env, config, seed, conv)
-
-    class AnnealEntropy(BaseCallback):
-        """The coefficient of the coming update: the schedule's value as its rollout starts."""
-
-        def _on_rollout_start(self) -> None:
-            updates = model._n_updates // max(model.n_epochs, 1)
-            model.ent_coef = config.entropy_coefficient(env.episodes, self.num_timesteps, updates)
-
-        def _on_step(self) -> bool:
-            return True
-
+    model = sb3_model(env, config, seed, conv)
     start = time.perf_counter()
-    model.learn(total_timesteps=steps, callback=AnnealEntropy())
+    model.learn(total_timesteps=steps, callback=sb3_schedule(model, env, config))
     return model.num_timesteps / (time.perf_counter() - start), model
 
 

@@ -28,7 +28,8 @@ from policy_store.store import PolicyStore
 from policy_store.zoo import import_zoo
 from trainer import stats
 from trainer.evaluate import EpisodeResult, Scenario, evaluate, trained_world
-from trainer.results import SCENARIOS, _commit
+from trainer.plan import code_revision
+from trainer.results import SCENARIOS
 
 METHODS = ("entropy", "equal", "task")
 VARIANTS = {"leaves": {}, "stays": {"stay_after_delivery": True}}
@@ -61,7 +62,7 @@ def run(zoo: Path, episodes: int, seed: int) -> dict[str, Any]:
         "question": "does the focal agent's leaving after its delivery keep blending from helping?",
         "scenario": "cooking-2", "combinations": [list(c) for c in spec.combinations],
         "episodes_per_combination": episodes, "evaluation_seed": seed, "training_seeds": 1,
-        "policies": str(zoo), "commit": _commit(),
+        "policies": str(zoo), "commit": code_revision(),
         "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "wall_time_s": walls,
         "metrics": {}, "tests": {}}
     for name, results in played.items():

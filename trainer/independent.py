@@ -87,6 +87,23 @@ def sb3_model(env: Any, config: PPOConfig, seed: int, conv: bool) -> Any:
                seed=seed, device="cpu", verbose=0)
 
 
+def sb3_schedule(model: Any, env: Any, config: PPOConfig, episodes: int | None = None) -> Any:
+    """An SB3 callback that sets coexist's entropy coefficient as each rollout starts (the coming
+    update's value) and, with ``episodes``, stops once ``env`` (:func:`task_gym`) has finished
+    that many episodes."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Schedule(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            updates = model._n_updates // max(model.n_epochs, 1)
+            model.ent_coef = config.entropy_coefficient(env.episodes, self.num_timesteps, updates)
+
+        def _on_step(self) -> bool:
+            return episodes is None or bool(env.episodes < episodes)
+
+    return Schedule()
+
+
 def sb3_tensors(model: Any) -> dict[str, np.ndarray]:
     """An SB3 MlpPolicy's weights as ``paper_spec``'s task network tensors."""
     sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.policy.state_dict().items()}
@@ -110,7 +127,6 @@ def train_partner(env_name: str, goal: str, *, episodes: int, seed: int, conv: b
     """SB3 PPO on ``goal``'s task view for ``episodes`` episodes: the spec, tensors and metadata.
     ``conv``: a convolution first (None: ``paper_spec``'s default, for grid views)."""
     import stable_baselines3
-    from stable_baselines3.common.callbacks import BaseCallback
 
     ppo = config or PPOConfig()
     view, _ = task_view(env_name, goal, dict(options or {"n_agents": 1}))
@@ -118,19 +134,8 @@ def train_partner(env_name: str, goal: str, *, episodes: int, seed: int, conv: b
     use_conv = spec["networks"]["policy"]["architecture"] == "conv_mlp"
     env = task_gym(view)
     model = sb3_model(env, ppo, seed, use_conv)
-
-    class Budget(BaseCallback):
-        """Stop after ``episodes`` episodes; anneal the entropy coefficient as coexist's schedule."""
-
-        def _on_rollout_start(self) -> None:
-            updates = model._n_updates // max(model.n_epochs, 1)
-            model.ent_coef = ppo.entropy_coefficient(env.episodes, self.num_timesteps, updates)
-
-        def _on_step(self) -> bool:
-            return bool(env.episodes < episodes)
-
     start = time.perf_counter()
-    model.learn(total_timesteps=10**9, callback=Budget())
+    model.learn(total_timesteps=10**9, callback=sb3_schedule(model, env, ppo, episodes))
     wall = time.perf_counter() - start
     meta = {"trainer": f"stable-baselines3 {stable_baselines3.__version__}", "independent": True,
             "sb3_seed": seed, "budget": {"episodes": episodes},

@@ -18,9 +18,9 @@ Two steps, each a command:
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import json
 import math
-import subprocess
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -44,6 +44,7 @@ from trainer.evaluate import (
     trained_world,
 )
 from trainer.independent import PARTNER_ALIAS
+from trainer.plan import code_revision
 
 FORMAT = "coexist.results/1"
 EPISODES_PER_SEED = 300
@@ -205,6 +206,7 @@ def available_methods(store: PolicyStore, spec: ScenarioSpec,
     """The methods of ``spec`` whose policies every training seed has; why each other one is not."""
     env = spec.env
 
+    @functools.cache  # the methods need overlapping policies: ask the store once each
     def has(kind: str, goal: str, seed: int) -> bool:
         name = f"{env}/{kind}/{goal}" if goal else f"{env}/{kind}"
         try:
@@ -246,15 +248,6 @@ def available_methods(store: PolicyStore, spec: ScenarioSpec,
         else:
             methods.append(method)
     return methods, missing
-
-
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).parent)
-        return out.stdout.strip() or "unknown"
-    except OSError:
-        return "unknown"
 
 
 def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str | None) -> dict[str, Any]:
@@ -387,7 +380,7 @@ def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str
             path = out_dir / f"{key}.json"
             path.write_text(json.dumps({
                 "format": FORMAT, "scenario": key, "env": env, "training_seeds": list(use), "plan": plan,
-                "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": _commit(),
+                "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": code_revision(),
                 "training": training_cost(store, env, use, plan), "kinds": kinds}, indent=1) + "\n")
             written[key] = path
             continue
@@ -408,7 +401,7 @@ def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str
             "partners": (f"the task policies aliased {spec.partners!r}" if spec.partners
                          else "the task policies of the next training seed"),
             "episodes_per_seed_per_combination": per_combo, "plan": plan,
-            "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": _commit(),
+            "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": code_revision(),
             "wall_time_s": round(wall, 1), "episodes": len(results),
             "episodes_per_s": round(len(results) / wall, 1) if wall > 0 else None,
             "methods": {m: _per_seed([r for r in results if r.method == m], use) for m in methods},
@@ -475,11 +468,12 @@ def judge(claim: Claim, figures: dict[str, Any] | None) -> Verdict:
     if claim.expected == "equal":
         assert claim.margin is not None
         margin = claim.margin * abs(float(np.nanmean(b))) if claim.relative else claim.margin
-        test = stats.equivalence(a, b, margin) if margin > 0 else stats.welch(a, b)
+        if not margin > 0:  # a relative margin of a zero mean: no tie can be tested
+            return Verdict(claim, stats.NOT_MEASURED, why=f"{claim.b}'s mean is 0: no relative margin")
+        test = stats.equivalence(a, b, margin)
     else:
         test = stats.welch(a, b)
-    verdict = stats.verdict(test, claim.expected) if test.test == "tost" or claim.expected != "equal" \
-        else stats.NOT_MEASURED
+    verdict = stats.verdict(test, claim.expected)
     method_entry = {} if "kinds" in figures else figures["methods"].get(
         "entropy" if claim.metric == "gi" else claim.a, {})
     return Verdict(claim, verdict, a=stats.mean_ci(a).to_dict(), b=stats.mean_ci(b).to_dict(),
@@ -521,6 +515,14 @@ METRIC_NAMES = {"focal_completed": "focal completion", "others_completed": "othe
                 "interaction_return": "interaction learners' return"}
 
 
+def _label(side: str) -> str:
+    """A claim's side as the report names it: methods as they are, Fig. 9's ``gi_bin_5`` as
+    "bin 5", Fig. 5's ``last_tenth`` as "last tenth"."""
+    if side.startswith("gi_bin_"):
+        return side.replace("gi_bin_", "bin ")
+    return side.replace("_", " ") if side.endswith("_tenth") else side
+
+
 def render(figures_dir: Path, out: Path) -> list[Verdict]:
     """Test every claim on the figures files and write the report (``out``) with a chart per
     figure beside it (``<out dir>/results/fig-<N>.png``)."""
@@ -548,11 +550,7 @@ def render(figures_dir: Path, out: Path) -> list[Verdict]:
              "|---|---|---|---|---|---|---|---|"]
     for v in verdicts:
         c = v.claim
-        a_name = "entropy" if c.metric == "gi" else c.a
-        label_a = c.a.replace("gi_bin_", "bin ").replace("_", " ") if c.metric == "gi" or \
-            c.figure == "5" else a_name
-        label_b = c.b.replace("gi_bin_", "bin ").replace("_", " ") if c.metric == "gi" or \
-            c.figure == "5" else c.b
+        label_a, label_b = _label(c.a), _label(c.b)
         if v.verdict == stats.NOT_MEASURED:
             cells = ["–", "–", "–", f"not measured: {v.why}"]
         else:

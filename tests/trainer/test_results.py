@@ -114,6 +114,11 @@ def test_verdicts_come_from_the_tests_over_training_seeds() -> None:
     far = _figures({"entropy": {"focal_completed": [0.70, 0.71, 0.69, 0.70, 0.72]},
                     "task": {"focal_completed": [0.91, 0.92, 0.90, 0.91, 0.91]}})
     assert paper.judge(tie, far).verdict == stats.NOT_REPRODUCED
+    # A tie within 1% of a zero mean has no margin to test.
+    relative = next(c for c in paper.CLAIMS if c.relative and c.scenario == "particle-2")
+    zero = _figures({relative.a: {"team_reward": [0.1, -0.1, 0.0]}, relative.b: {"team_reward": [0.0] * 3}})
+    v = paper.judge(relative, zero)
+    assert v.verdict == stats.NOT_MEASURED and "mean is 0" in v.why
 
 
 def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> None:
