@@ -7,8 +7,8 @@ PYTEST_ARGS ?=
 LOCK    := requirements.lock.txt
 PIP     := $(BIN)/python -m pip --no-input
 # Extras by role (pyproject.toml): the demo serves and plays episodes; the suite needs everything.
-EXTRAS_all  := serve,train,postgres,distributed,dev
-EXTRAS_demo := serve,train
+EXTRAS_all  := serve,compiled,train,postgres,distributed,dev
+EXTRAS_demo := serve,compiled,train
 
 .PHONY: install demo test bench lint lock proto clean fuzz browser deploy-test
 

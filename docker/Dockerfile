@@ -28,7 +28,7 @@ RUN apt-get update \
  && apt-get install -y --no-install-recommends build-essential \
  && rm -rf /var/lib/apt/lists/*
 ARG COEXIST_TORCH_INDEX=https://download.pytorch.org/whl/cpu
-ARG COEXIST_EXTRAS=serve,postgres
+ARG COEXIST_EXTRAS=serve,compiled,postgres
 WORKDIR /src
 COPY pyproject.toml README.md requirements.lock.txt ./
 COPY policy_store ./policy_store

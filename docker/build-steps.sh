@@ -6,7 +6,7 @@
 #
 #   build-steps.sh VENV SOURCE_DIR
 #
-# COEXIST_EXTRAS   extras to install (default: serve,postgres, a serving replica; a training
+# COEXIST_EXTRAS   extras to install (default: serve,compiled,postgres, a serving replica; a training
 #                  image adds train, and distributed for Ray: serve,train,postgres,distributed)
 # COEXIST_TORCH_INDEX
 #                  a wheel index holding the CPU build of torch. On a normal build host (the
@@ -20,7 +20,7 @@ set -eu
 
 VENV=${1:?usage: build-steps.sh VENV SOURCE_DIR}
 SOURCE=${2:?usage: build-steps.sh VENV SOURCE_DIR}
-EXTRAS=${COEXIST_EXTRAS:-serve,postgres}
+EXTRAS=${COEXIST_EXTRAS:-serve,compiled,postgres}
 PYTHON=${PYTHON:-python3.11}
 
 # pip's own configuration, when the image build hands it in as secrets (docs/deploying.md): a

@@ -111,7 +111,7 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
       args:
-        COEXIST_EXTRAS: serve,train,postgres,distributed
+        COEXIST_EXTRAS: serve,compiled,train,postgres,distributed
     entrypoint: ["coexist-entrypoint", "--", "ray"]
     command: ["start", "--head", "--port=6379", "--dashboard-host=0.0.0.0", "--block"]
     environment:
