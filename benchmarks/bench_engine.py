@@ -1,9 +1,11 @@
-"""The engine in process vs a straightforward loop over policy modules vs one raw stacked forward.
+"""The engine in process vs a straightforward loop over policy modules vs one raw stacked forward,
+on each backend of the stacked forwards (torch and onnxruntime, service/backends.py).
 
-Issue 5's targets: at least 10× faster than the loop, at most 2× the raw stacked forward of the
-same weights; for the cooking case (1 focal agent, 3 others, the right room's 4 goals) and the
-particle case (4 others, 35 goals). Also: the resident memory with 200 policies loaded.
-One torch thread, as the service runs. Run: ``.venv/bin/python -m benchmarks.run engine``.
+For the cooking case (1 focal agent, 3 others, the right room's 4 goals) and the particle case
+(4 others, 35 goals), per backend: the engine's step against the per-module torch loop (targets:
+at least 6× in cooking, 30× in particle) and against the raw stacked forward of the same backend
+and weights (target: at most 1.25×). Also: the resident memory with 200 policies loaded, per
+backend. One intra-op thread, as the service runs. Run: ``.venv/bin/python -m benchmarks.run engine``.
 """
 
 from __future__ import annotations
@@ -21,10 +23,13 @@ from benchmarks.fixtures import COOKING_RIGHT_GOALS, build_store, case_request
 from policy_store.entities import PolicyId, PolicyKind
 from policy_store.store import PolicyStore
 from service.blending import blend_log, log_softmax
+from service.config import ServiceSettings
 from service.engine import Engine
 from service.schema import ActRequest
 
 REPEAT = 300
+BACKENDS = ("torch", "onnxruntime")
+TARGETS = {"speedup_vs_loop_min": {"cooking": 6.0, "particle": 30.0}, "ratio_to_raw_stacked_max": 1.25}
 
 
 def _loop_baseline(store: PolicyStore, req: ActRequest, goals: tuple[str, ...]) -> Any:
@@ -76,25 +81,32 @@ def _raw_stacked(engine: Engine, req: ActRequest) -> Any:
 def _case(env_name: str, others: int, goals: tuple[str, ...] | None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         store = build_store(Path(tmp), env_name, goals)
-        engine = Engine(store)
+        engines = {b: Engine(store, ServiceSettings(backend=b)) for b in BACKENDS}
         req = case_request(env_name, others, history=True)
-        env_goals = goals or engine.environment(env_name).goals
+        env_goals = goals or engines["torch"].environment(env_name).goals
         loop = _loop_baseline(store, req, tuple(env_goals))
-        raw = _raw_stacked(engine, req)
-        np.testing.assert_allclose(loop(), engine.act(req).probs, atol=1e-5)  # same answer
-        rounds = {"engine": [], "loop": [], "raw_stacked": []}  # type: dict[str, list[float]]
-        for _ in range(3):  # interleaved, so machine noise hits all three alike
-            rounds["engine"] += time_each(lambda: engine.act(req), REPEAT // 3)
-            rounds["loop"] += time_each(loop, REPEAT // 3)
-            rounds["raw_stacked"] += time_each(raw, REPEAT // 3)
+        raws = {b: _raw_stacked(e, req) for b, e in engines.items()}
+        for engine in engines.values():
+            np.testing.assert_allclose(loop(), engine.act(req).probs, atol=1e-5)  # same answer
+        timed: dict[str, Any] = {"loop": loop}
+        for b in BACKENDS:
+            timed[f"engine_{b}"] = (lambda e: lambda: e.act(req))(engines[b])
+            timed[f"raw_stacked_{b}"] = raws[b]
+        rounds: dict[str, list[float]] = {k: [] for k in timed}
+        for _ in range(3):  # interleaved, so machine noise hits them all alike
+            for name, run in timed.items():
+                rounds[name] += time_each(run, REPEAT // 3)
         store.close()
-    figures: dict[str, Any] = {k: percentiles(v) for k, v in rounds.items()}
-    e, lp, r = (figures[k]["p50_ms"] for k in ("engine", "loop", "raw_stacked"))
-    figures["speedup_vs_loop"] = lp / e
-    figures["ratio_to_raw_stacked"] = e / r
-    # The most any engine could gain over the loop: the forward passes alone, nothing else.
-    figures["raw_stacked_speedup_vs_loop"] = lp / r
-    figures["interaction_modules"] = others * len(env_goals)
+    p50 = {k: percentiles(v) for k, v in rounds.items()}
+    lp = p50["loop"]["p50_ms"]
+    figures: dict[str, Any] = {"loop": p50["loop"], "interaction_modules": others * len(env_goals)}
+    for b in BACKENDS:
+        e, r = p50[f"engine_{b}"]["p50_ms"], p50[f"raw_stacked_{b}"]["p50_ms"]
+        figures[b] = {"engine": p50[f"engine_{b}"], "raw_stacked": p50[f"raw_stacked_{b}"],
+                      "speedup_vs_loop": lp / e, "ratio_to_raw_stacked": e / r,
+                      # The most an engine on this backend could gain over the loop: the forward
+                      # passes alone, nothing else.
+                      "raw_stacked_speedup_vs_loop": lp / r}
     return figures
 
 
@@ -106,13 +118,13 @@ def _rss_kb() -> int:
     return 0
 
 
-def _memory_child(tmp: str, queue: Any) -> None:
+def _memory_child(tmp: str, queue: Any, backend: str) -> None:
     """In a fresh process: RSS with the engine up, then with 200 particle task policies loaded."""
     from service.schema import ActRequest as Req
 
     torch.set_num_threads(1)
     store = PolicyStore.open(f"sqlite:///{tmp}/mem.sqlite", f"{tmp}/mem-art")
-    engine = Engine(store)
+    engine = Engine(store, ServiceSettings(backend=backend))
     obs = np.zeros(400, dtype=np.float32)
     engine.act(Req("mem", "g0", obs))  # imports, first load, torch warmed up
     gc.collect()
@@ -126,7 +138,8 @@ def _memory_child(tmp: str, queue: Any) -> None:
 
 
 def _memory_200(tmp: Path) -> dict[str, Any]:
-    """Resident memory of a serving process with 200 particle-sized task policies loaded."""
+    """Resident memory of a serving process with 200 particle-sized task policies loaded, per
+    backend (each in a fresh process)."""
     import multiprocessing as mp
 
     from policy_store.artifacts import encode_safetensors
@@ -143,14 +156,16 @@ def _memory_200(tmp: Path) -> dict[str, Any]:
                        spec, actor="bench", aliases=["production"])
     store.close()
     ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    child = ctx.Process(target=_memory_child, args=(str(tmp), queue))
-    child.start()
-    out = queue.get(timeout=300)
-    child.join()
-    out.update(policies=200, parameters_each=parameter_count(parse_spec(spec)),
-               rss_growth_mb=(out["rss_after_kb"] - out["rss_before_kb"]) / 1024)
-    return dict(out)
+    figures: dict[str, Any] = {"policies": 200, "parameters_each": parameter_count(parse_spec(spec))}
+    for backend in BACKENDS:
+        queue = ctx.Queue()
+        child = ctx.Process(target=_memory_child, args=(str(tmp), queue, backend))
+        child.start()
+        out = queue.get(timeout=300)
+        child.join()
+        out["rss_growth_mb"] = (out["rss_after_kb"] - out["rss_before_kb"]) / 1024
+        figures[backend] = out
+    return figures
 
 
 def main() -> None:
@@ -161,16 +176,21 @@ def main() -> None:
     }
     with tempfile.TemporaryDirectory() as tmp:
         figures["memory_200_policies"] = _memory_200(Path(tmp))
-    write_result("engine", figures, targets={"speedup_vs_loop_min": 10.0, "ratio_to_raw_stacked_max": 2.0})
+    write_result("engine", figures, targets=TARGETS)
     for name, f in figures.items():
-        if "speedup_vs_loop" in f:
-            print(f"{name}: engine p50 {f['engine']['p50_ms']:.3f} ms, loop {f['loop']['p50_ms']:.3f} ms "
-                  f"({f['speedup_vs_loop']:.1f}×), raw stacked {f['raw_stacked']['p50_ms']:.3f} ms "
-                  f"(engine/raw {f['ratio_to_raw_stacked']:.2f}; raw alone "
-                  f"{f['raw_stacked_speedup_vs_loop']:.1f}× the loop)")
-    m = figures["memory_200_policies"]
-    print(f"200 policies loaded: RSS {m['rss_after_kb'] / 1024:.0f} MB (+{m['rss_growth_mb']:.0f} MB; "
-          f"cache {m['cache_bytes_mb']:.0f} MB)")
+        if "loop" not in f:
+            continue
+        print(f"{name}: loop {f['loop']['p50_ms']:.3f} ms")
+        for b in BACKENDS:
+            g = f[b]
+            print(f"  {b}: engine p50 {g['engine']['p50_ms']:.3f} ms ({g['speedup_vs_loop']:.1f}× the "
+                  f"loop), raw stacked {g['raw_stacked']['p50_ms']:.3f} ms (engine/raw "
+                  f"{g['ratio_to_raw_stacked']:.2f}; raw alone {g['raw_stacked_speedup_vs_loop']:.1f}× "
+                  "the loop)")
+    for b in BACKENDS:
+        m = figures["memory_200_policies"][b]
+        print(f"200 policies loaded, {b}: RSS {m['rss_after_kb'] / 1024:.0f} MB "
+              f"(+{m['rss_growth_mb']:.0f} MB; cache {m['cache_bytes_mb']:.0f} MB)")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "serve": ("fastapi", "starlette", "uvicorn", "orjson", "prometheus_client", "grpc",
               "grpc_health", "grpc_reflection", "google", "httpx", "multipart"),
     "train": ("pettingzoo", "gymnasium", "lbforaging", "PIL", "matplotlib"),
+    "compiled": ("onnxruntime", "onnx"),
     "postgres": ("psycopg",),
     "distributed": ("ray",),
 }

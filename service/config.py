@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -21,6 +23,10 @@ class ServiceSettings(BaseSettings):
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="Largest request body.")
     torch_threads: int = Field(default=1, ge=1, le=64,
                                description="Intra-op threads; 1 is fastest for small nets under load.")
+    backend: Literal["auto", "torch", "onnxruntime"] = Field(
+        default="auto", description="What runs the stacked forwards: torch, or onnxruntime (ONNX "
+                                    "graphs built in memory from the stored weights; the 'compiled' "
+                                    "extra); auto is onnxruntime when it is installed, else torch.")
     require_infer_token: bool | None = Field(
         default=None, description="Whether /v1/act needs a token with the infer scope; default: "
                                   "yes when binding to a non-loopback address.")
@@ -41,3 +47,11 @@ class ServiceSettings(BaseSettings):
                                               "check a known token keeps working on the per-step path.")
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1024,
                                   description="Largest policy upload.")
+    batching: bool = Field(default=True,
+                           description="Dynamic batching: single steps that arrive together (REST "
+                                       "/v1/act, gRPC Act and ActStream) run as one stacked forward.")
+    batch_max: int = Field(default=64, ge=1, le=4096,
+                           description="Most single steps run together by dynamic batching.")
+    batch_delay_s: float = Field(default=0.0, ge=0, le=0.1,
+                                 description="How long a batch of two or more queued steps waits for "
+                                             "more; a lone step never waits.")

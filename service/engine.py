@@ -34,7 +34,9 @@ import torch
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
 from policy_store.store import INT_MAX, LoadedPolicy, PolicyStore
-from service.blending import Mode, blend_log_columns
+from service import steps
+from service.backends import Stack, make_stack, resolve_backend
+from service.blending import Mode
 from service.config import ServiceSettings
 from service.errors import (
     InvalidRequestError,
@@ -43,8 +45,7 @@ from service.errors import (
     UnavailableError,
     from_store_error,
 )
-from service.schema import ActRequest, ActResponse, OtherAgent, OtherResult
-from service.stacked import StackedPolicies
+from service.schema import ActRequest, ActResponse, OtherAgent
 
 log = logging.getLogger("coexist.engine")
 
@@ -78,6 +79,10 @@ class EngineStats:
     poll_failures: int = 0
     last_poll_ok: float = 0.0
     store_reachable: bool = True
+    batches: int = 0
+    """Dynamic batches run (``service.batching``): flushes that answered at least one step."""
+    batched_steps: int = 0
+    """Steps those batches answered."""
     by_mode: dict[str, int] = field(default_factory=dict)
 
 
@@ -120,7 +125,7 @@ class ByteLRU:
 class _InteractionSet:
     """The interaction policies of one environment under one alias/pins, stacked."""
 
-    stack: StackedPolicies | None
+    stack: Stack | None
     goal_index: np.ndarray
     """Indices (in the environment's goal order) of the goals the stack covers, in stack order."""
     refs: dict[str, str]
@@ -168,6 +173,8 @@ class Engine:
         # torch thread that is not scheduled stalls every matmul (measured: 0.5 ms steps became
         # 10 ms during an evaluation beside other work). The process serving an engine runs one.
         torch.set_num_threads(self.settings.torch_threads)
+        # What runs the stacked forwards (service/backends.py): "torch" or "onnxruntime", once.
+        self.backend = resolve_backend(self.settings.backend)
         self.stats = EngineStats()
         self._cache = ByteLRU(self.settings.cache_bytes, self.stats)
         self._envs: dict[str, Environment] = {}
@@ -223,10 +230,11 @@ class Engine:
         """Answer one control step; ServiceError subclasses for anything wrong."""
         self.stats.requests += 1
         try:
-            return self._act(request)
+            step = self.prepare(request)
         except ServiceError:
             self.stats.errors += 1
             raise
+        return self._finish(step, steps.forward([step])[0])
 
     def act_cached(self, request: ActRequest) -> ActResponse | None:
         """:meth:`act` when the step needs nothing from the store (every environment, alias and
@@ -241,26 +249,70 @@ class Engine:
         finally:
             self._local.no_store = False
 
+    def act_many(self, requests: Sequence[ActRequest], *, cached: bool = False
+                 ) -> list[ActResponse | ServiceError | None]:
+        """Independent steps answered together: one stacked forward per network they share.
+
+        Each item gets its own answer or its own error (a bad request fails only itself). With
+        ``cached``, a step that needs the store is not answered: its item is None, for the
+        caller to run with :meth:`act` off the event loop (as :meth:`act_cached`)."""
+        out: list[ActResponse | ServiceError | None] = [None] * len(requests)
+        ready: list[tuple[int, steps.Step]] = []
+        self._local.no_store = cached
+        try:
+            for i, req in enumerate(requests):
+                try:
+                    ready.append((i, self.prepare(req)))
+                    self.stats.requests += 1
+                except StoreNeeded:
+                    pass
+                except ServiceError as exc:
+                    self.stats.requests += 1
+                    self.stats.errors += 1
+                    out[i] = exc
+        finally:
+            self._local.no_store = False
+        prepared = [step for _, step in ready]
+        for (i, _), answer in zip(ready, self._finish_many(prepared), strict=True):
+            out[i] = answer
+        return out
+
     def _store_allowed(self) -> None:
         if getattr(self._local, "no_store", False):
             raise StoreNeeded
 
     def act_batch(self, requests: Sequence[ActRequest]) -> list[ActResponse]:
-        """Answer many steps in order; a bad item fails the whole batch, naming its index."""
+        """Answer many steps in order, their networks run once for all; a bad item fails the
+        whole batch, naming its index."""
         if len(requests) > self.settings.max_batch:
             raise InvalidRequestError(
                 f"a batch holds at most {self.settings.max_batch} requests, got {len(requests)}",
                 "requests")
-        out = []
+        prepared = []
         for i, req in enumerate(requests):
+            self.stats.requests += 1
             try:
-                out.append(self.act(req))
+                prepared.append(self.prepare(req))
             except ServiceError as exc:
+                self.stats.errors += 1
                 where = f"requests[{i}]" + (f".{exc.field}" if exc.field else "")
                 raise type(exc)(f"requests[{i}]: {exc.message}", where) from None
-        return out
+        return self._finish_many(prepared)
 
-    def _act(self, req: ActRequest) -> ActResponse:
+    def _finish(self, step: steps.Step, outputs: Any) -> ActResponse:
+        answer = steps.finish(step, outputs, self._rng)
+        mode = step.mode.value
+        self.stats.by_mode[mode] = self.stats.by_mode.get(mode, 0) + 1
+        return answer
+
+    def _finish_many(self, prepared: list[steps.Step]) -> list[ActResponse]:
+        answers = steps.finish_many(prepared, steps.forward(prepared), self._rng)
+        for step in prepared:
+            self.stats.by_mode[step.mode.value] = self.stats.by_mode.get(step.mode.value, 0) + 1
+        return answers
+
+    def prepare(self, req: ActRequest) -> steps.Step:
+        """Check one request against its environment and resolve (and load) what it needs."""
         env = self.environment(req.env)
         info = self._info(env)
         mode = _MODES.get(req.mode) if isinstance(req.mode, str) else None
@@ -277,6 +329,9 @@ class Engine:
                 f"at most {self.settings.max_others} other agents per request, got {len(others)}",
                 "others")
         _check_ids(others)
+        seed = req.seed
+        if seed is not None and (type(seed) is not int or not 0 <= seed < 2**63):  # checked greedy too
+            raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
         alias = self._alias(req.alias or self.settings.default_alias)
         pins = _pins(req.versions, goals)
 
@@ -300,80 +355,11 @@ class Engine:
             iset = self._interaction_set(env, alias, pins)
             versions["interaction"] = iset.refs
             skipped = iset.skipped
-        views = _views(info, others)
-
-        # The step's tensor work. No grad mode is needed: neither the stacked weights nor the
-        # inputs (all from numpy) require grad, so no graph is recorded, and the context
-        # manager measured dearer than what it saves. The task's and the interaction policies'
-        # logits become the columns of one (A, 1 + Gc·n) array, log-softmaxed down the columns
-        # in float64 by one torch call (along a 5-wide last axis the same call takes ~7×
-        # longer); the blending works on those columns.
-        actions = info.action_count
-        z = task.forward(torch.from_numpy(obs[None])).view(actions, 1)
-        if gi is not None:
-            inferred_probs = torch.softmax(gi.forward(torch.from_numpy(histories)), -1,
-                                           dtype=torch.float64).numpy()[0]  # (k, G)
-            if len(inferred) == len(others):
-                goal_probs = inferred_probs
-            else:
-                goal_probs[inferred] = inferred_probs
-        if iset is not None:
-            assert iset.stack is not None
-            logits = iset.stack.forward(torch.from_numpy(views))  # (Gc, n, A)
-            z = torch.cat((z, logits.view(-1, actions).T), 1)
-        logp = torch.log_softmax(z, 0, dtype=torch.float64).numpy()
-        task_logp = logp[:, 0]
-        inter_logp = logp[:, 1:]  # column j·n + i: goal j of the stack, other agent i
-
-        if iset is None:
-            covered_goals: Sequence[str] = ()
-            column_probs = np.zeros(0)
-        else:
-            covered_goals = iset.goals
-            blend_goal_probs = goal_probs if iset.all_goals else goal_probs[:, iset.goal_index]
-            column_probs = blend_goal_probs.T.reshape(-1)
-        probs, task_weight, w_columns = blend_log_columns(task_logp, inter_logp, column_probs, mode)
-        weights = w_columns.reshape(len(covered_goals), len(others)).T
-        action = self._choose(probs, req.sample, req.seed)
-        # Rows and names have the same lengths by construction (zip without strict: ~1 µs a dict).
-        others_out = [
-            OtherResult(id=o.id, goal_probs=dict(zip(goals, gp, strict=False)),
-                        weights=dict(zip(covered_goals, w, strict=False)))
-            for o, gp, w in zip(others, goal_probs.tolist(), weights.tolist(),
-                                strict=False)
-        ]
-        self.stats.by_mode[mode.value] = self.stats.by_mode.get(mode.value, 0) + 1
-        response = ActResponse(
-            probs=probs,
-            action=action,
-            task_weight=float(task_weight),
-            others=others_out,
-            versions=versions,
-            skipped_goals=skipped,
-        )
-        if req.explain:
-            inter_probs = np.exp(inter_logp).T.reshape(len(covered_goals), len(others), actions)
-            response = ActResponse(
-                **{**response.__dict__,
-                   "task_probs": np.exp(task_logp).tolist(),
-                   "interaction_probs": {
-                       o.id: {g: inter_probs[j, i].tolist() for j, g in enumerate(covered_goals)}
-                       for i, o in enumerate(others)}})
-        return response
-
-    def _choose(self, probs: list[float], sample: bool, seed: int | None) -> int:
-        if seed is not None and (type(seed) is not int or not 0 <= seed < 2**63):  # checked greedy too
-            raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
-        if not sample:
-            return max(range(len(probs)), key=probs.__getitem__)
-        # random.Random seeds in ~2 µs where a numpy Generator takes ~50 µs; one draw is all we need.
-        draw = random.Random(seed).random() if seed is not None else self._rng.random()
-        threshold, total = draw * sum(probs), 0.0
-        for action, p in enumerate(probs):  # |A| is small: a plain loop beats cumsum + searchsorted
-            total += p
-            if total > threshold:
-                return action
-        return len(probs) - 1
+        return steps.Step(request=req, goals=goals, actions=info.action_count, mode=mode,
+                          others=others, task=task, observation=obs[None], goal_probs=goal_probs,
+                          inferred=inferred, gi=gi, histories=histories if gi is not None else None,
+                          interaction=iset, views=_views(info, others), versions=versions,
+                          skipped=skipped)
 
     # -- resolution and loading --------------------------------------------------------------
 
@@ -462,12 +448,13 @@ class Engine:
             self._cache.put(key, loaded, sum(t.nbytes for t in loaded.tensors.values()))
         return loaded
 
-    def _single(self, ref: str, head: str) -> StackedPolicies:
+    def _single(self, ref: str, head: str) -> Stack:
         key = ("single", ref, head)
         stack = self._cache.get(key)
         if stack is None:
             loaded = self._loaded(ref)
-            stack = StackedPolicies(loaded.spec, [loaded.tensors], head)
+            stack = make_stack(loaded.spec, [loaded.tensors], head, self.backend,
+                               self.settings.torch_threads)
             self._cache.put(key, stack, stack.nbytes)
         return stack
 
@@ -504,7 +491,8 @@ class Engine:
                 raise UnavailableError(
                     f"the interaction policies of {env.name} under {alias!r} do not share one "
                     "network spec; they cannot be stacked", "alias")
-            stack = StackedPolicies(loaded[0].spec, [lp.tensors for lp in loaded], "policy")
+            stack = make_stack(loaded[0].spec, [lp.tensors for lp in loaded], "policy",
+                               self.backend, self.settings.torch_threads)
             index = np.array([env.goals.index(g) for g in refs], dtype=np.int64)
             iset = _InteractionSet(stack, index, refs, skipped, goals=tuple(refs),
                                    all_goals=tuple(refs) == tuple(env.goals))

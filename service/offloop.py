@@ -17,6 +17,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
+from service.batching import Batcher
 from service.engine import Engine
 from service.errors import UnavailableError
 from service.schema import ActRequest, ActResponse
@@ -36,13 +37,29 @@ class StoreCalls:
         if pool is None:
             pool = _POOLS[engine] = ThreadPoolExecutor(STORE_THREADS, thread_name_prefix="coexist-store")
         self._pool = pool
+        self._batchers: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, Batcher] = (
+            weakref.WeakKeyDictionary())
 
     async def act(self, request: ActRequest) -> ActResponse:
-        """The step's answer; on the loop when nothing needs the store."""
+        """The step's answer; on the loop when nothing needs the store. With dynamic batching
+        (``settings.batching``), together with the other steps queued now (``service.batching``)."""
+        if self.engine.settings.batching:
+            return await self.batcher().act(request)
         answer = self.engine.act_cached(request)
         if answer is not None:
             return answer
         return await self.run(self.engine.act, request)
+
+    def batcher(self) -> Batcher:
+        """This adapter's batcher on the running loop."""
+        loop = asyncio.get_running_loop()
+        batcher = self._batchers.get(loop)
+        if batcher is None:
+            settings = self.engine.settings
+            batcher = self._batchers[loop] = Batcher(
+                self.engine, lambda req: self.run(self.engine.act, req), settings.batch_max,
+                settings.batch_delay_s)
+        return batcher
 
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         """``fn(*args)`` on the store pool, within ``wait_s`` or an UnavailableError (503)."""
