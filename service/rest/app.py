@@ -3,7 +3,8 @@
 Errors are RFC 9457 problem details (``application/problem+json``) naming the field; bad input is
 a 4xx, never a 500. A plainly valid body is parsed by orjson straight into numpy arrays
 (:mod:`service.rest.fastparse`); anything else by pydantic-core (``model_validate_json``), which
-gives its coercions and its errors. Answers are encoded with orjson: the per-step path does no
+gives its coercions and its errors. A body of binary tensors (``application/octet-stream``) is
+read by :mod:`service.rest.binary`. Answers are encoded with orjson: the per-step path does no
 more work than it must.
 """
 
@@ -18,7 +19,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, InfoMetricFamily
 from prometheus_client.registry import Collector
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -29,6 +30,7 @@ from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, ServiceError
 from service.offloop import StoreCalls
+from service.rest import binary
 from service.rest.fastparse import parse_act, parse_batch
 from service.rest.limits import BodyLimit, require_json
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
@@ -76,6 +78,10 @@ class _EngineCollector(Collector):
             ("coexist_alias_moves_refused", s.refused_moves,
              "Alias moves onto a version that did not load; the version before kept serving."),
             ("coexist_store_poll_failures", s.poll_failures, "Failed alias polls."),
+            ("coexist_dynamic_batches", s.batches,
+             "Dynamic batches of single steps run (REST and gRPC)."),
+            ("coexist_dynamic_batched_steps", s.batched_steps,
+             "Single steps answered in dynamic batches; divided by the batches: the mean size."),
         ]:
             yield CounterMetricFamily(name, doc, value=value)
         yield GaugeMetricFamily("coexist_loaded_bytes", "Bytes of loaded policies.",
@@ -84,6 +90,8 @@ class _EngineCollector(Collector):
                                 value=self.engine.loaded_items)
         yield GaugeMetricFamily("coexist_store_reachable", "1 when the store answered last.",
                                 value=1.0 if s.store_reachable else 0.0)
+        yield InfoMetricFamily("coexist_backend", "What runs the stacked forwards.",
+                               value={"backend": self.engine.backend})
 
 
 def authenticator(engine: Engine, settings: ServiceSettings, require_infer_token: bool) -> Authenticator:
@@ -165,21 +173,27 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
 
     async def _act(request: Request) -> Response:
         await authorize(request)
-        require_json(request)
-        body = await request.body()  # its size and its time are BodyLimit's (service.rest.limits)
-        # orjson straight to numpy when the body is plainly valid; pydantic for the rest (its
-        # errors), as before.
-        req = parse_act(body) or ActRequestIn.model_validate_json(body).to_request()
+        if binary.is_binary(request):  # binary tensors (service.rest.binary)
+            req = await binary.read_act(request)
+        else:
+            require_json(request)
+            body = await request.body()  # its size and its time are BodyLimit's (service.rest.limits)
+            # orjson straight to numpy when the body is plainly valid; pydantic for the rest (its
+            # errors), as before.
+            req = parse_act(body) or ActRequestIn.model_validate_json(body).to_request()
         answer = await calls.act(req)
         return Response(orjson.dumps(answer.to_dict()), media_type="application/json")
 
     async def _act_batch(request: Request) -> Response:
         await authorize(request)
-        require_json(request)
-        body = await request.body()
-        reqs = parse_batch(body)
-        if reqs is None:
-            reqs = [r.to_request() for r in ActBatchIn.model_validate_json(body).requests]
+        if binary.is_binary(request):
+            reqs = await binary.read_batch(request)
+        else:
+            require_json(request)
+            body = await request.body()
+            parsed = parse_batch(body)
+            reqs = parsed if parsed is not None else [
+                r.to_request() for r in ActBatchIn.model_validate_json(body).requests]
         if len(reqs) > settings.max_batch:
             raise InvalidRequestError(
                 f"a batch holds at most {settings.max_batch} requests, got {len(reqs)}",
@@ -191,21 +205,31 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
                         media_type="application/json")
 
     act_run, batch_run = timed("/v1/act", _act), timed("/v1/act/batch", _act_batch)
-    body_doc = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
-        "$ref": "#/components/schemas/ActRequestIn"}}}}}
-    batch_doc = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
-        "$ref": "#/components/schemas/ActBatchIn"}}}}}
+    binary_doc = {binary.MEDIA_TYPE: {"schema": {"type": "string", "format": "binary", "description": (
+        "Binary tensors (KServe v2 binary tensor data extension): a JSON header of "
+        "Inference-Header-Content-Length bytes — parameters (the scalar fields, by field path) "
+        "and inputs (name, datatype FP32|FP64|FP16|UINT8, shape, parameters.binary_data_size) — "
+        "then each input's little-endian bytes in order. docs/service.md, \"Binary tensors\".")}}}
+    length_doc = [{"name": "Inference-Header-Content-Length", "in": "header", "required": False,
+                   "schema": {"type": "integer"},
+                   "description": "With application/octet-stream: the JSON header's byte length."}]
+    body_doc = {"parameters": length_doc, "requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/ActRequestIn"}}, **binary_doc}}}
+    batch_doc = {"parameters": length_doc, "requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/ActBatchIn"}}, **binary_doc}}}
 
     @app.post("/v1/act", response_model=ActResponseOut, responses=problem_responses,
               openapi_extra=body_doc, summary="Blend one control step")
     async def act(request: Request) -> Response:
-        """Observation of the focal agent and whoever is present → blended action distribution."""
+        """Observation of the focal agent and whoever is present → blended action distribution
+        (JSON, or binary tensors: application/octet-stream)."""
         return await act_run(request)
 
     @app.post("/v1/act/batch", response_model=ActBatchOut, responses=problem_responses,
               openapi_extra=batch_doc, summary="Blend many control steps, in order")
     async def act_batch(request: Request) -> Response:
-        """A bad item makes the whole batch a 4xx naming its index (``requests[i]...``)."""
+        """A bad item makes the whole batch a 4xx naming its index (``requests[i]...``); JSON, or
+        binary tensors named ``requests[i].…``."""
         return await batch_run(request)
 
     app.include_router(registry_router(engine.store, auth, settings.max_upload_bytes))
@@ -227,7 +251,8 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
             return Response(orjson.dumps({"status": "draining"}), status_code=503,
                             media_type="application/json")
         ok, detail = engine.ready()
-        return Response(orjson.dumps({"status": detail}), status_code=200 if ok else 503,
+        return Response(orjson.dumps({"status": detail, "backend": engine.backend}),
+                        status_code=200 if ok else 503,
                         media_type="application/json")
 
     @app.get("/metrics", summary="Prometheus metrics")
