@@ -13,8 +13,16 @@ bodies with httpx, a gRPC client steps one `ActStream` episode with `GrpcClient.
 Everything shares the machine's 2 cores — replicas, the balancer and the clients — so the
 two-replica figures show what the balancer costs here more than what a second host would add.
 
+Also, into ``benchmarks/results/load_workers.json``: one replica with ``--workers 2`` against
+``--workers 1``, both up at once and measured in turn (``COEXIST_BENCH_WORKERS_ROUNDS`` rounds,
+default 2), REST and ActStream at 16 clients: the issue's target is ≥ 1.7× the requests per
+second. The file records the load average before the run, since other work on the machine
+takes cores from the second worker; ``COEXIST_BENCH_MACHINE_NOTE`` adds a note of the run's
+own.
+
 Run: ``.venv/bin/python -m benchmarks.run load`` (``COEXIST_BENCH_LOAD_S`` seconds per figure,
-default 5).
+default 5); ``COEXIST_BENCH_LOAD_PARTS=workers`` runs only the workers comparison (``replicas``
+only the rest).
 """
 
 from __future__ import annotations
@@ -177,13 +185,31 @@ def _measure(kind: str, target: str, payload: Any, clients: int) -> dict[str, An
 # -- servers and the balancer -------------------------------------------------------------------
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process and its descendants have used so far (Linux)."""
+    total, pending = 0.0, [pid]
+    while pending:
+        p = pending.pop()
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            pending += [int(c) for c in Path(f"/proc/{p}/task/{p}/children").read_text().split()]
+        except (OSError, IndexError, ValueError):
+            continue
+    return total
+
+
 @contextlib.contextmanager
-def _replica(tmp: Path, index: int) -> Iterator[tuple[int, int]]:
+def _replica(tmp: Path, index: int, workers: int = 1, pids: list[int] | None = None
+             ) -> Iterator[tuple[int, int]]:
     rest, grpc_port = free_port(), free_port()
     env = {"COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
            "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "COEXIST_TORCH_THREADS": "1"}
     with (tmp / f"replica-{index}.log").open("wb") as log:
-        proc = spawn_serve(rest, grpc_port, env=env, stdout=log, stderr=subprocess.STDOUT)
+        proc = spawn_serve(rest, grpc_port, env=env, stdout=log, stderr=subprocess.STDOUT,
+                           extra=["--workers", str(workers)])
+    if pids is not None:
+        pids.append(proc.pid)
     try:
         wait_ready(f"http://127.0.0.1:{rest}", proc, timeout=90)
         yield rest, grpc_port
@@ -294,14 +320,78 @@ def _run_levels(rest: int, grpc_port: int, body: bytes, step: dict[str, Any]) ->
     return out
 
 
+WORKERS_CLIENTS = 16
+WORKERS_ROUNDS = int(os.environ.get("COEXIST_BENCH_WORKERS_ROUNDS", "2"))
+
+
+def _workers_figures(tmp: Path, body: bytes, step: dict[str, Any]) -> dict[str, Any]:
+    """REST and ActStream at 16 clients on `coexist serve --workers 2` and `--workers 1`, both
+    up at once and measured in turn, so that both see the same machine."""
+    out: dict[str, Any] = {"rounds": [], "mean_requests_per_s": {}, "ratio_2_to_1": {}}
+    pids: list[int] = []
+    with _replica(tmp, 11, workers=1, pids=pids) as one, _replica(tmp, 12, workers=2, pids=pids) as two:
+        for round_ in range(WORKERS_ROUNDS):
+            figures: dict[str, Any] = {}
+            for workers, (rest, grpc_port), pid in (("1", one, pids[0]), ("2", two, pids[1])):
+                figures[workers] = {}
+                for name, kind, target, payload in (
+                        ("rest_act", "rest", f"http://127.0.0.1:{rest}/v1/act", body),
+                        ("grpc_actstream", "grpc", f"127.0.0.1:{grpc_port}", step)):
+                    cpu = _cpu_s(pid)
+                    figure = _measure(kind, target, payload, WORKERS_CLIENTS)
+                    # The servers' CPU per answer (warm-up included): what a free core would turn
+                    # into throughput.
+                    figure["server_cpu_ms_per_request"] = round(
+                        (_cpu_s(pid) - cpu) * 1e3 / max(1, figure["n"]), 3)
+                    figures[workers][name] = figure
+                print(f"   round {round_ + 1}, --workers {workers}: REST "
+                      f"{figures[workers]['rest_act']['requests_per_s']:>7.1f}/s "
+                      f"({figures[workers]['rest_act']['server_cpu_ms_per_request']:.2f} ms CPU each) | "
+                      f"ActStream {figures[workers]['grpc_actstream']['requests_per_s']:>7.1f}/s "
+                      f"({figures[workers]['grpc_actstream']['server_cpu_ms_per_request']:.2f} ms CPU each)",
+                      flush=True)
+            out["rounds"].append(figures)
+    for kind in ("rest_act", "grpc_actstream"):
+        means = {w: round(sum(r[w][kind]["requests_per_s"] for r in out["rounds"]) / len(out["rounds"]), 1)
+                 for w in ("1", "2")}
+        out["mean_requests_per_s"][kind] = means
+        out.setdefault("mean_server_cpu_ms_per_request", {})[kind] = {
+            w: round(sum(r[w][kind]["server_cpu_ms_per_request"] for r in out["rounds"])
+                     / len(out["rounds"]), 3) for w in ("1", "2")}
+        out["ratio_2_to_1"][kind] = round(means["2"] / means["1"], 2)
+    print(f"   --workers 2 / --workers 1 at {WORKERS_CLIENTS} clients: REST "
+          f"{out['ratio_2_to_1']['rest_act']:.2f}×, ActStream {out['ratio_2_to_1']['grpc_actstream']:.2f}× "
+          "(target ≥ 1.7×)", flush=True)
+    return out
+
+
 def main() -> None:
     from benchmarks.fixtures import build_store
 
+    parts = set(os.environ.get("COEXIST_BENCH_LOAD_PARTS", "replicas,workers").split(","))
     body, step = _case_payloads()
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         build_store(tmp, ENV_NAME).close()
+        if "workers" in parts:
+            load_before = os.getloadavg()
+            print(f"   one replica, --workers 2 against --workers 1 (load average {load_before[0]:.1f})",
+                  flush=True)
+            workers = _workers_figures(tmp, body, step)
+            extra = {"machine_note": os.environ["COEXIST_BENCH_MACHINE_NOTE"]} \
+                if os.environ.get("COEXIST_BENCH_MACHINE_NOTE") else {}
+            write_result(
+                "load_workers", workers, case=f"{ENV_NAME}: 1 focal agent, 1 other with a known goal "
+                "(512 floats); sampled actions", seconds_per_figure=SECONDS,
+                clients=f"{WORKERS_CLIENTS} threads in 2 processes, one connection each (the kernel "
+                        "spreads connections over the workers)", target="--workers 2 ≥ 1.7× --workers 1",
+                note="the servers and the clients share the machine's cores; the load average says how "
+                     "busy it was with other work before the run",
+                load_average_before=[round(x, 2) for x in load_before],
+                load_average_after=[round(x, 2) for x in os.getloadavg()], **extra)
+        if "replicas" not in parts:
+            return
         with _replica(tmp, 0) as first:
             print("   one replica", flush=True)
             figures["one_replica"] = _run_levels(*first, body, step)

@@ -5,7 +5,7 @@ Heavy imports (torch, the environments) happen inside commands, so `coexist --he
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
@@ -39,9 +39,16 @@ def serve(
     drain_delay: Annotated[float, typer.Option(
         envvar="COEXIST_DRAIN_DELAY_S",
         help="Seconds /readyz says 503 after SIGTERM before the listeners close.")] = 0.0,
+    backend: Annotated[Literal["auto", "torch", "onnxruntime"] | None, typer.Option(
+        help="What runs the stacked forwards (default: COEXIST_BACKEND, else auto: onnxruntime "
+             "when installed, else torch).")] = None,
     database_url: Annotated[str | None, typer.Option(envvar="COEXIST_DATABASE_URL")] = None,
     artifact_root: Annotated[str | None, typer.Option(envvar="COEXIST_ARTIFACT_ROOT")] = None,
     log_level: Annotated[str, typer.Option(help="debug | info | warning")] = "info",
+    workers: Annotated[int, typer.Option(
+        min=1, envvar="COEXIST_WORKERS",
+        help="Server processes on the same ports (SO_REUSEPORT), each with its own engine and "
+             "cache, under a supervisor that restarts them; 1 is one process, no supervisor.")] = 1,
 ) -> None:
     """Serve blended action distributions over REST and gRPC until SIGTERM, then drain."""
     import asyncio
@@ -51,6 +58,7 @@ def serve(
 
     from policy_store.errors import StoreError
     from policy_store.store import PolicyStore
+    from service.backends import BackendUnavailableError, resolve_backend
     from service.config import ServiceSettings
     from service.serve import ServeOptions
     from service.serve import serve as run
@@ -58,19 +66,31 @@ def serve(
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
-        settings = ServiceSettings()
+        settings = ServiceSettings() if backend is None else ServiceSettings(backend=backend)
+        resolve_backend(settings.backend)
         store = PolicyStore.open(database_url, artifact_root)
     except ValidationError as exc:
         typer.echo(f"error: bad configuration: {exc}", err=True)
+        raise typer.Exit(2) from None
+    except BackendUnavailableError as exc:
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     except StoreError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     options = ServeOptions(rest_host=host, rest_port=rest_port, grpc_host=host,
                            grpc_port=grpc_port or None, grace_s=grace, drain_delay_s=drain_delay,
-                           log_level=log_level)
+                           log_level=log_level, workers=workers)
     try:
-        asyncio.run(run(store, settings, options))
+        if workers > 1:
+            from service.serve import supervise
+
+            store.close()  # each worker opens its own; the supervisor forks them holding none
+            status = supervise(settings, options, database_url, artifact_root)
+            if status:
+                raise typer.Exit(status)
+        else:
+            asyncio.run(run(store, settings, options))
     except OSError as exc:
         typer.echo(f"error: cannot listen: {exc}", err=True)
         raise typer.Exit(1) from None
