@@ -22,7 +22,12 @@ own.
 
 Run: ``.venv/bin/python -m benchmarks.run load`` (``COEXIST_BENCH_LOAD_S`` seconds per figure,
 default 5); ``COEXIST_BENCH_LOAD_PARTS=workers`` runs only the workers comparison (``replicas``
-only the rest).
+only the replicas, ``batching`` only the batching comparison; comma-separated).
+
+Also, into ``benchmarks/results/load_batching.json``: cooking's `/v1/act` with binary tensors
+and dynamic batching on and off (two replicas up at once, measured in turn,
+``COEXIST_BENCH_BATCHING_ROUNDS`` rounds, default 2) at 64 clients (target ≥ 3× the requests per
+second) and at 1 client (p50 within 10%).
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ from service.process import free_port, spawn_serve, stop, wait_ready
 
 LEVELS = (1, 16, 64)
 SECONDS = float(os.environ.get("COEXIST_BENCH_LOAD_S", "5"))
+BATCHING_ROUNDS = int(os.environ.get("COEXIST_BENCH_BATCHING_ROUNDS", "2"))
 ENV_NAME = "foraging"
 
 
@@ -82,10 +88,13 @@ class _Start:
         return self.start_at.value, self.start_at.value + SECONDS
 
 
-def _rest_thread(url: str, body: bytes, start: _Start, out: list[float], errors: list[int]) -> None:
+def _rest_thread(url: str, body: bytes | tuple[bytes, dict[str, str]], start: _Start, out: list[float],
+                 errors: list[int]) -> None:
     import httpx
 
     headers = {"content-type": "application/json"}
+    if isinstance(body, tuple):  # a binary body (service.client.encode_act) and its headers
+        body, headers = body
     with httpx.Client(timeout=30) as client:
         try:
             for _ in range(3):
@@ -200,11 +209,12 @@ def _cpu_s(pid: int) -> float:
 
 
 @contextlib.contextmanager
-def _replica(tmp: Path, index: int, workers: int = 1, pids: list[int] | None = None
-             ) -> Iterator[tuple[int, int]]:
+def _replica(tmp: Path, index: int, workers: int = 1, pids: list[int] | None = None,
+             settings: dict[str, str] | None = None) -> Iterator[tuple[int, int]]:
     rest, grpc_port = free_port(), free_port()
     env = {"COEXIST_DATABASE_URL": f"sqlite:///{tmp}/bench.sqlite",
-           "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "COEXIST_TORCH_THREADS": "1"}
+           "COEXIST_ARTIFACT_ROOT": f"{tmp}/artifacts", "COEXIST_TORCH_THREADS": "1",
+           **(settings or {})}
     with (tmp / f"replica-{index}.log").open("wb") as log:
         proc = spawn_serve(rest, grpc_port, env=env, stdout=log, stderr=subprocess.STDOUT,
                            extra=["--workers", str(workers)])
@@ -365,15 +375,60 @@ def _workers_figures(tmp: Path, body: bytes, step: dict[str, Any]) -> dict[str, 
     return out
 
 
-def main() -> None:
-    from benchmarks.fixtures import build_store
+def _batching_figures(tmp: Path) -> dict[str, Any]:
+    """Cooking's `/v1/act` (3 others with histories, binary tensors) with dynamic batching on and
+    off, both replicas up at once and measured in turn, at 1 and 64 clients."""
+    from benchmarks.fixtures import case_request
+    from service.client import encode_act
 
-    parts = set(os.environ.get("COEXIST_BENCH_LOAD_PARTS", "replicas,workers").split(","))
+    payload = encode_act(case_request("cooking", 3, history=True, seed=0))
+    out: dict[str, Any] = {"rounds": []}
+    with _replica(tmp, 21, settings={"COEXIST_BATCHING": "true"}) as on, \
+            _replica(tmp, 22, settings={"COEXIST_BATCHING": "false"}) as off:
+        for round_ in range(BATCHING_ROUNDS):
+            figures: dict[str, Any] = {}
+            for name, (rest, _) in (("on", on), ("off", off)):
+                url = f"http://127.0.0.1:{rest}/v1/act"
+                figures[name] = {f"{c}_clients": _measure("rest", url, payload, c) for c in (1, 64)}
+                print(f"   round {round_ + 1}, batching {name}: 64 clients "
+                      f"{figures[name]['64_clients']['requests_per_s']:>7.1f}/s, 1 client p50 "
+                      f"{figures[name]['1_clients']['p50_ms']:.2f} ms", flush=True)
+            out["rounds"].append(figures)
+
+    def mean(setting: str, clients: int, key: str) -> float:
+        return sum(r[setting][f"{clients}_clients"][key] for r in out["rounds"]) / len(out["rounds"])
+
+    out["requests_per_s_64_on_to_off"] = round(mean("on", 64, "requests_per_s")
+                                               / mean("off", 64, "requests_per_s"), 2)
+    out["p50_1_client_on_to_off"] = round(mean("on", 1, "p50_ms") / mean("off", 1, "p50_ms"), 3)
+    print(f"   batching on / off: {out['requests_per_s_64_on_to_off']:.2f}× the requests/s at 64 "
+          f"clients (target ≥ 3×); p50 at 1 client {out['p50_1_client_on_to_off']:.2f}× (target ≤ 1.1×)",
+          flush=True)
+    return out
+
+
+def main() -> None:
+    from benchmarks.fixtures import COOKING_RIGHT_GOALS, build_store
+
+    parts = set(os.environ.get("COEXIST_BENCH_LOAD_PARTS", "replicas,workers,batching").split(","))
     body, step = _case_payloads()
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         build_store(tmp, ENV_NAME).close()
+        if "batching" in parts:
+            cooking = tmp / "cooking"
+            cooking.mkdir()
+            build_store(cooking, "cooking", COOKING_RIGHT_GOALS).close()
+            load_before = os.getloadavg()
+            batching = _batching_figures(cooking)
+            write_result(
+                "load_batching", batching, case="cooking: 1 focal agent, 3 others with histories, "
+                "4 interaction goals; binary tensors; sampled actions", seconds_per_figure=SECONDS,
+                target="batching on ≥ 3× the requests/s of off at 64 clients; p50 at 1 client ≤ 1.1×",
+                note="the servers and the clients share the machine's cores",
+                load_average_before=[round(x, 2) for x in load_before],
+                load_average_after=[round(x, 2) for x in os.getloadavg()])
         if "workers" in parts:
             load_before = os.getloadavg()
             print(f"   one replica, --workers 2 against --workers 1 (load average {load_before[0]:.1f})",
