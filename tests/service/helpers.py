@@ -118,3 +118,19 @@ class ServerThread:
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(5)
         self.loop.close()
+
+
+def assert_same_request(got: ActRequest, want: ActRequest) -> None:
+    """``got`` (a parser's, float32 arrays) carries exactly what ``want`` does."""
+    assert (got.env, got.goal, got.mode, got.sample, got.seed, got.alias, got.explain, got.versions) == (
+        want.env, want.goal, want.mode, want.sample, want.seed, want.alias, want.explain, want.versions)
+    assert isinstance(got.observation, np.ndarray) and got.observation.dtype == np.float32
+    np.testing.assert_array_equal(got.observation, np.asarray(want.observation, np.float32).reshape(-1))
+    assert len(got.others) == len(want.others)
+    for g, w in zip(got.others, want.others, strict=True):
+        assert (g.id, g.goal, g.goal_probs) == (w.id, w.goal, w.goal_probs)
+        np.testing.assert_array_equal(g.observation, np.asarray(w.observation, np.float32))
+        if w.history is None:
+            assert g.history is None
+        else:
+            np.testing.assert_array_equal(g.history, np.asarray(w.history, np.float32))

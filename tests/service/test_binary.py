@@ -25,7 +25,7 @@ from service.process import free_port
 from service.rest import create_app
 from service.rest.binary import parse_act, parse_batch
 from service.schema import ActRequest, OtherAgent
-from tests.service.helpers import BAD_REQUESTS, toy_obs, toy_request
+from tests.service.helpers import BAD_REQUESTS, assert_same_request, toy_obs, toy_request
 
 LENGTH = "Inference-Header-Content-Length"
 ZOO = Path(__file__).resolve().parents[2] / "zoo"
@@ -64,28 +64,13 @@ def _tensor(name: str, values: Any, datatype: str = "FP32") -> tuple[dict[str, A
              "parameters": {"binary_data_size": arr.nbytes}}, arr.tobytes())
 
 
-def _same_request(got: ActRequest, want: ActRequest) -> None:
-    assert (got.env, got.goal, got.mode, got.sample, got.seed, got.alias, got.explain, got.versions) == (
-        want.env, want.goal, want.mode, want.sample, want.seed, want.alias, want.explain, want.versions)
-    assert isinstance(got.observation, np.ndarray) and got.observation.dtype == np.float32
-    np.testing.assert_array_equal(got.observation, np.asarray(want.observation, np.float32).reshape(-1))
-    assert len(got.others) == len(want.others)
-    for g, w in zip(got.others, want.others, strict=True):
-        assert (g.id, g.goal, g.goal_probs) == (w.id, w.goal, w.goal_probs)
-        np.testing.assert_array_equal(g.observation, np.asarray(w.observation, np.float32))
-        if w.history is None:
-            assert g.history is None
-        else:
-            np.testing.assert_array_equal(g.history, np.asarray(w.history, np.float32))
-
-
 def test_the_parser_reads_what_the_encoder_wrote_over_the_body_itself() -> None:
     req = toy_request(seed=3, alias="staging", mode="equal", explain=True,
                       versions={"task": 2, "interaction": {"red": 1}, "goal_inference": 1})
     body, headers = encode_act(req)
     buf = bytearray(body)
     got = parse_act(buf, headers[LENGTH])
-    _same_request(got, req)
+    assert_same_request(got, req)
     assert int(headers[LENGTH]) % 8 == 0  # the header is padded: FP32 tensors start aligned
     flat = np.frombuffer(buf, np.uint8)
     for arr in (got.observation, got.others[0].observation, got.others[1].history):
@@ -94,7 +79,7 @@ def test_the_parser_reads_what_the_encoder_wrote_over_the_body_itself() -> None:
     batch, batch_headers = encode_batch([req, toy_request(goal="blue", others=[])])
     parsed = parse_batch(bytearray(batch), batch_headers[LENGTH])
     assert len(parsed) == 2 and parsed[1].goal == "blue" and parsed[1].others == []
-    _same_request(parsed[0], req)
+    assert_same_request(parsed[0], req)
     empty_body, empty_headers = encode_batch([])
     assert parse_batch(empty_body, empty_headers[LENGTH]) == []
     by_hand, hand_headers = _join({"inputs": []}, [])

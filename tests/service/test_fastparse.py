@@ -10,7 +10,7 @@ import pytest
 
 from service.rest.fastparse import parse_act, parse_batch
 from service.rest.models import ActRequestIn
-from service.schema import ActRequest
+from tests.service.helpers import assert_same_request
 
 
 def _body(**changes: Any) -> dict[str, Any]:
@@ -24,21 +24,6 @@ def _body(**changes: Any) -> dict[str, Any]:
     return body
 
 
-def _same(fast: ActRequest, slow: ActRequest) -> None:
-    assert (fast.env, fast.goal, fast.mode, fast.sample, fast.seed, fast.alias, fast.explain,
-            fast.versions) == (slow.env, slow.goal, slow.mode, slow.sample, slow.seed, slow.alias,
-                               slow.explain, slow.versions)
-    np.testing.assert_array_equal(fast.observation, np.asarray(slow.observation, np.float32))
-    assert len(fast.others) == len(slow.others)
-    for f, s in zip(fast.others, slow.others, strict=True):
-        assert (f.id, f.goal, f.goal_probs) == (s.id, s.goal, s.goal_probs)
-        np.testing.assert_array_equal(f.observation, np.asarray(s.observation, np.float32))
-        if s.history is None:
-            assert f.history is None
-        else:
-            np.testing.assert_array_equal(f.history, np.asarray(s.history, np.float32))
-
-
 @pytest.mark.parametrize("body", [
     _body(),
     {"env": "toy", "goal": "red", "observation": [1.0]},  # defaults
@@ -49,10 +34,10 @@ def test_plainly_valid_bodies_parse_as_pydantic_parses_them(body: dict[str, Any]
     fast = parse_act(raw)
     assert fast is not None
     assert isinstance(fast.observation, np.ndarray) and fast.observation.dtype == np.float32
-    _same(fast, ActRequestIn.model_validate_json(raw).to_request())
+    assert_same_request(fast, ActRequestIn.model_validate_json(raw).to_request())
     batch = parse_batch(orjson.dumps({"requests": [body, body]}))
     assert batch is not None and len(batch) == 2
-    _same(batch[1], fast)
+    assert_same_request(batch[1], fast)
 
 
 @pytest.mark.parametrize("raw", [
