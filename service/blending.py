@@ -173,8 +173,8 @@ def blend_log_columns(
         pc = p[:, None]
         d = x - t[:, None]
         q = np.exp(x)
-        # log1p(q/p) is 3 µs where logaddexp(0, d) is 15; q/p ≤ e^700 cannot overflow, and a
-        # task probability below e^-700 (absurd logits) takes the overflow-free form.
+        # log1p(q/p) is several times cheaper than logaddexp(0, d); q/p ≤ e^700 cannot overflow,
+        # and a task probability below e^-700 (absurd logits) takes the overflow-free form.
         s = np.log1p(q / pc) if min(tl) > _LOG_RATIO_SAFE else np.logaddexp(0.0, d)
         s -= _LN2
         d *= q

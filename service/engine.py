@@ -170,8 +170,8 @@ class Engine:
         self.store = store
         self.settings = settings or ServiceSettings()
         # These networks are far too small for intra-op parallelism: on a busy machine a second
-        # torch thread that is not scheduled stalls every matmul (measured: 0.5 ms steps became
-        # 10 ms during an evaluation beside other work). The process serving an engine runs one.
+        # torch thread that is not scheduled stalls every matmul (steps became many times slower
+        # during an evaluation beside other work). The process serving an engine runs one.
         torch.set_num_threads(self.settings.torch_threads)
         # What runs the stacked forwards (service/backends.py): "torch" or "onnxruntime", once.
         self.backend = resolve_backend(self.settings.backend)

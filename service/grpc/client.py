@@ -65,8 +65,8 @@ def _varint(n: int) -> bytes:
 def _floats(field_number: int, values: ArrayLike, name: str) -> bytes:
     """A packed ``repeated float`` field, to merge into its message.
 
-    Filling the field value by value costs ~40 µs for 1,701 floats (~250 µs from a numpy array);
-    packing the bytes costs ~1 µs. The packed encoding is the proto3 default, so nothing differs.
+    Filling the field value by value costs far more than packing the bytes once, above all from
+    a numpy array. The packed encoding is the proto3 default, so nothing differs.
     """
     try:
         raw = np.asarray(values, dtype="<f4").reshape(-1).tobytes()

@@ -6,7 +6,7 @@ engine, encode the answer. Every check and every error message is the engine's; 
 message REST gives and the field in the trailing metadata ``field``.
 
 A step (``Act``, a stream message) runs on the event loop, as REST's routes do: it takes about a
-millisecond, and handing it to a thread measured 0.1-0.4 ms more per call on this machine
+millisecond, and handing it to a thread costs a sizeable part of that again
 (``benchmarks/bench_grpc.py``). A batch, up to ``max_batch`` steps, runs on a small thread pool
 so that the loop (shared with REST under ``coexist serve``) keeps answering meanwhile.
 """

@@ -3,8 +3,7 @@
 pydantic-core validating ``list[float]`` builds and checks a Python float per number (a cooking
 step with histories carries 22,000 of them) and leaves Python lists, which the engine must then
 convert; orjson parses the same body in two-thirds of pydantic's time, and numpy turns each
-number list into an array in one call. Parse and engine together: 3.07 ms against 3.29 by the
-pydantic path (docs/service.md, "Speed"). This is a fast path only: it
+number list into an array in one call (docs/service.md, "Speed"). This is a fast path only: it
 accepts a body when every value has exactly the type the schema (``service.rest.models``) names
 — strings, booleans, integers, number lists of the right nesting, no unknown keys — and
 returns ``None`` for anything else, so that pydantic parses it as before and gives the same
