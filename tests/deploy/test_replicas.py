@@ -271,7 +271,10 @@ class Load:
         want = self.dep.expected.get((step, *combo))
         if want is None:
             return f"act[{step}] answered by versions never in production together: {answer['versions']}"
-        if max(abs(a - b) for a, b in zip(answer["probs"], want, strict=True)) > 1e-9:
+        # Under load, steps are batched with others (docs/service.md, "Dynamic batching"): the
+        # same probabilities up to the rounding of the larger products, far below what tells
+        # two versions apart.
+        if max(abs(a - b) for a, b in zip(answer["probs"], want, strict=True)) > 1e-6:
             return f"act[{step}]: probabilities differ from those of {answer['versions']}"
         self.result.combos[combo[:2]] += 1
         return None
