@@ -39,10 +39,6 @@ class Batcher:
         self._seen = self._turns = 0
         self._delayed = False
         self._tasks: set[asyncio.Task[None]] = set()
-        self.batches = 0
-        """Flushes that ran the networks (for /metrics)."""
-        self.steps = 0
-        """Steps those flushes answered."""
 
     async def act(self, request: ActRequest) -> ActResponse:
         """The step's answer, computed with whatever else is queued."""
@@ -98,9 +94,7 @@ class Batcher:
                 fut.set_result(answer)
             else:
                 fut.set_exception(answer)
-        if answered:
-            self.batches += 1
-            self.steps += answered
+        if answered:  # for /metrics
             self.engine.stats.batches += 1
             self.engine.stats.batched_steps += answered
 

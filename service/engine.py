@@ -234,7 +234,7 @@ class Engine:
         except ServiceError:
             self.stats.errors += 1
             raise
-        return self._finish(step, steps.forward([step])[0])
+        return self._finish_many([step])[0]
 
     def act_cached(self, request: ActRequest) -> ActResponse | None:
         """:meth:`act` when the step needs nothing from the store (every environment, alias and
@@ -298,12 +298,6 @@ class Engine:
                 where = f"requests[{i}]" + (f".{exc.field}" if exc.field else "")
                 raise type(exc)(f"requests[{i}]: {exc.message}", where) from None
         return self._finish_many(prepared)
-
-    def _finish(self, step: steps.Step, outputs: Any) -> ActResponse:
-        answer = steps.finish(step, outputs, self._rng)
-        mode = step.mode.value
-        self.stats.by_mode[mode] = self.stats.by_mode.get(mode, 0) + 1
-        return answer
 
     def _finish_many(self, prepared: list[steps.Step]) -> list[ActResponse]:
         answers = steps.finish_many(prepared, steps.forward(prepared), self._rng)

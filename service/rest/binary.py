@@ -25,14 +25,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import orjson
 
+from service import client
 from service.errors import InvalidRequestError, UnsupportedMediaTypeError
 from service.schema import ActRequest, OtherAgent
 
 if TYPE_CHECKING:
     from starlette.requests import Request
 
-MEDIA_TYPE = "application/octet-stream"
-HEADER_LENGTH = "inference-header-content-length"
+MEDIA_TYPE = client.BINARY_MEDIA_TYPE
+HEADER_LENGTH = client.HEADER_LENGTH.lower()  # as Starlette's headers and the errors' field name it
 DATATYPES: dict[str, np.dtype[Any]] = {
     "FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"), "FP16": np.dtype("<f2"), "UINT8": np.dtype("u1")}
 _F32 = DATATYPES["FP32"]

@@ -12,7 +12,6 @@ import pytest
 
 from policy_store.store import PolicyStore
 from policy_store.zoo import import_zoo
-from service.batching import Batcher
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.errors import InvalidRequestError, ServiceError
@@ -107,31 +106,30 @@ def test_concurrent_steps_run_as_one_batch_and_a_lone_one_does_not_wait(engine: 
     reqs = [toy_request(sample=True, seed=s) for s in range(20)]
     want = [engine.act(r) for r in reqs]
 
-    async def together() -> tuple[list[ActResponse], Batcher]:
-        batcher = calls.batcher()
-        return list(await asyncio.gather(*(calls.act(r) for r in reqs))), batcher
+    async def together() -> list[ActResponse]:
+        return list(await asyncio.gather(*(calls.act(r) for r in reqs)))
 
-    got, batcher = asyncio.run(together())
+    got = asyncio.run(together())
     assert [g.action for g in got] == [w.action for w in want]
     np.testing.assert_allclose([g.probs for g in got], [w.probs for w in want], atol=1e-6)
-    assert (batcher.batches, batcher.steps) == (1, 20)
+    assert (engine.stats.batches, engine.stats.batched_steps) == (1, 20)
 
     slow = Engine(engine.store, ServiceSettings(batch_delay_s=0.1))
     slow.act(toy_request())
     slow_calls = StoreCalls(slow, 5.0)
 
-    async def alone() -> tuple[float, float, Batcher]:
+    async def alone() -> tuple[float, float]:
         t0 = time.perf_counter()
         await slow_calls.act(reqs[0])
         lone = time.perf_counter() - t0
         t0 = time.perf_counter()
         await asyncio.gather(*(slow_calls.act(r) for r in reqs[:3]))
-        return lone, time.perf_counter() - t0, slow_calls.batcher()
+        return lone, time.perf_counter() - t0
 
-    lone, three, slow_batcher = asyncio.run(alone())
+    lone, three = asyncio.run(alone())
     assert lone < 0.05  # a lone step never waits for the 0.1 s delay
     assert three >= 0.09  # a batch of three waited for more
-    assert (slow_batcher.batches, slow_batcher.steps) == (2, 4)
+    assert (slow.stats.batches, slow.stats.batched_steps) == (2, 4)
 
 
 def test_the_batch_limit_splits_and_errors_reach_their_own_caller(engine: Engine) -> None:
@@ -141,14 +139,14 @@ def test_the_batch_limit_splits_and_errors_reach_their_own_caller(engine: Engine
     reqs = [toy_request(sample=True, seed=s) for s in range(10)]
     reqs[5] = toy_request(goal="purple")
 
-    async def run() -> tuple[list[ActResponse | BaseException], Batcher]:
-        out = await asyncio.gather(*(calls.act(r) for r in reqs), return_exceptions=True)
-        return list(out), calls.batcher()
+    async def run() -> list[ActResponse | BaseException]:
+        return list(await asyncio.gather(*(calls.act(r) for r in reqs), return_exceptions=True))
 
-    got, batcher = asyncio.run(run())
+    got = asyncio.run(run())
     assert isinstance(got[5], InvalidRequestError) and got[5].field == "goal"
     assert all(isinstance(g, ActResponse) for i, g in enumerate(got) if i != 5)
-    assert batcher.steps == 9 and batcher.batches == 3  # 4 + 4 (one of them the bad step) + 2
+    # 4 + 4 (one of them the bad step) + 2
+    assert (small.stats.batched_steps, small.stats.batches) == (9, 3)
 
 
 def test_a_step_that_needs_the_store_is_answered_off_the_loop(toy_store: PolicyStore) -> None:
