@@ -5,7 +5,7 @@ breaking one thing. Named as ``tests.trainer.plugin_envs:FACTORY``."""
 from __future__ import annotations
 
 import functools
-import time
+import itertools
 from collections import deque
 from typing import Any, ClassVar
 
@@ -163,8 +163,12 @@ def newest_first(**options: Any) -> Any:
 
 
 class _Unseeded(Corridor):
+    _starts = itertools.count()
+
     def _start(self) -> int:
-        return int(time.perf_counter_ns() // 1000) % CELLS  # not from reset(seed=...)
+        # Not from reset(seed=...), and never the same twice running: a clock-drawn start matched
+        # the one before 1 time in CELLS, and the check then had nothing to catch.
+        return next(self._starts) % CELLS
 
 
 def unseeded(**options: Any) -> Any:
