@@ -274,7 +274,14 @@ def check_against_environment(
     action_count: int,
     goal_count: int,
 ) -> None:
-    """Refuse a spec whose input or outputs disagree with the environment's declared sizes."""
+    """Refuse a spec whose input or outputs disagree with the environment's declared sizes.
+
+    A ``gpl`` network with a 1-D input reads each agent's coordinates instead of its task view
+    (``trainer.gpl``, ``GPLConfig.observation``); their length follows the env's food count, which
+    no declared view holds, so only its outputs are checked here."""
+    if kind == "gpl" and len(spec.input_shape) == 1:
+        _check_outputs(spec, kind, action_count, goal_count)
+        return
     view = view_for(kind)
     declared = observation_shapes.get(view)
     if declared is None:
@@ -293,6 +300,11 @@ def check_against_environment(
             f"{list(declared)} exactly",
             "spec.input_shape",
         )
+    _check_outputs(spec, kind, action_count, goal_count)
+
+
+def _check_outputs(spec: NetworkSpec, kind: str, action_count: int, goal_count: int) -> None:
+    """The spec has the networks ``kind`` needs, and each outputs what the environment needs."""
     sizes = {"action_count": action_count, "one": 1, "goal_count": goal_count}
     needed = required_networks(kind)
     missing = set(needed) - set(spec.networks)

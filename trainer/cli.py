@@ -274,6 +274,24 @@ def _resumes(saved: dict[str, Any]) -> str:
             f"(saved {when})")
 
 
+def _step_budget(job: Any) -> int:
+    """A GPL job's budget in env steps (its ``gpl.env_steps``); 0: the job counts episodes."""
+    return int(job.gpl.get("env_steps", 0)) if job.kind == "gpl" else 0
+
+
+def _budget(job: Any) -> str:
+    steps = _step_budget(job)
+    return f"{steps:,} env steps" if steps else f"{job.episodes} episodes"
+
+
+def _done_of_budget(job: Any, stats: dict[str, float]) -> str:
+    steps = _step_budget(job)
+    episodes = f"{stats.get('episodes', 0):.0f}"
+    if steps:
+        return f"{stats.get('env_steps', 0):,.0f}/{steps:,} env steps, {episodes} episodes"
+    return f"{episodes}/{job.episodes} episodes"
+
+
 @contextmanager
 def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
     """One rich progress bar per job (episodes, steps/s, current return), fed by plan events."""
@@ -282,11 +300,13 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
     bars = Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
                     TextColumn("{task.fields[speed]:>12} {task.fields[ret]:>28} {task.fields[state]}"),
                     TimeElapsedColumn(), disable=not enabled)
-    tasks = {j.id: bars.add_task(j.id, total=j.episodes, start=False, speed="", ret="", state="waiting")
+    tasks = {j.id: bars.add_task(j.id, total=_step_budget(j) or j.episodes, start=False, speed="", ret="",
+                                 state="waiting")
              for j in plan.jobs}
 
     def on_progress(job_id: str, stats: dict[str, float]) -> None:
-        fields: dict[str, Any] = {"completed": stats.get("episodes", 0)}
+        counted = "env_steps" if _step_budget(plan.job(job_id)) else "episodes"
+        fields: dict[str, Any] = {"completed": stats.get(counted, 0)}
         if "attempt" in stats:
             status = "abandoned" if stats.get("abandoned") else "running"
             fields["state"] = f"attempt {stats['attempt']:.0f} {status}"
@@ -342,7 +362,7 @@ def _event_log(plan: Any) -> tuple[Any, Any]:
         if now - last_logged.get(job_id, -PROGRESS_LOG_INTERVAL_S) < PROGRESS_LOG_INTERVAL_S:
             return
         last_logged[job_id] = now
-        parts = [f"{job_id}: {stats.get('episodes', 0):.0f}/{plan.job(job_id).episodes} episodes"]
+        parts = [f"{job_id}: {_done_of_budget(plan.job(job_id), stats)}"]
         if "attempt" in stats:
             parts[0] += f" (attempt {stats['attempt']:.0f})"
         if "steps_per_s" in stats:
@@ -357,7 +377,7 @@ def _event_log(plan: Any) -> tuple[Any, Any]:
         if event == "progress":
             on_progress(job_id, details)
         elif event == "started":
-            _log_line(f"{job_id}: started, {details.get('episodes')} episodes")
+            _log_line(f"{job_id}: started, {_budget(plan.job(job_id))}")
         elif event in ("skipped", "finished"):
             summary = details.get("summary") or {}
             extra = "".join(f", {k} {summary[k]:.3g}" for k in ("wall_time_s", "final_completion_rate")

@@ -302,11 +302,17 @@ def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed:
         worlds.append(_World(env, others, combo, s, rng))
     joint = (policies.network("joint", JOINT_GOAL_SEPARATOR.join(combo))
              if method == "joint" else None)
-    gpl = None
+    gpl, coordinates = None, False
     if method == "gpl":
         from trainer.gpl import GPLActor
 
-        gpl = GPLActor(policies.gpl(combo[0]), len(worlds), scenario.n_agents)
+        network = policies.gpl(combo[0])
+        gpl = GPLActor(network, len(worlds), scenario.n_agents)
+        coordinates = len(network.spec.input_shape) == 1  # a 1-D input reads coordinates
+        if coordinates and network.spec.input_size != 3 + 3 * int(worlds[0].env.food_count):
+            raise ValueError(f"the GPL network reads {network.spec.input_size} coordinates, the "
+                             f"scenario's foraging has {worlds[0].env.food_count} foods "
+                             f"({3 + 3 * int(worlds[0].env.food_count)} coordinates)")
     row = {id(w): k for k, w in enumerate(worlds)}
     while any(w.running for w in worlds):
         live = [w for w in worlds if w.running]
@@ -317,7 +323,7 @@ def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed:
                 actions[id(w)] = PolicyActor(joint, w.rng)(w.env.task_observation(FOCAL))
         elif gpl is not None:
             if focal_live:
-                team = [w.team() for w in focal_live]
+                team = [w.team(coordinates=coordinates) for w in focal_live]
                 chosen = gpl.act([row[id(w)] for w in focal_live], np.stack([v for v, _ in team]),
                                  np.stack([m for _, m in team]))
                 for w, a in zip(focal_live, chosen, strict=True):
@@ -365,11 +371,12 @@ class _World:
                           mode=_MODES[method], sample=True, seed=int(self.rng.integers(2**62)),
                           alias=alias)
 
-    def team(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every agent's task view (zeros for those not present) and who is present, agent_0 first:
-        what GPL reads each step."""
+    def team(self, *, coordinates: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Every agent's task view, or with ``coordinates`` its coordinates (zeros for those not
+        present), and who is present, agent_0 first: what GPL reads each step."""
         present = np.array([a in self.env.agents for a in self.env.possible_agents])
-        views = [self.env.task_observation(a) if p else None
+        observe = self.env.coordinate_observation if coordinates else self.env.task_observation
+        views = [observe(a) if p else None
                  for a, p in zip(self.env.possible_agents, present, strict=True)]
         shape = next(v for v in views if v is not None).shape
         return (np.stack([np.zeros(shape, np.float32) if v is None else v for v in views]), present)

@@ -112,6 +112,28 @@ class FastNetwork:
                 x = self._act(x)
         return x
 
+    def forward_many(self, name: str, observations: np.ndarray) -> np.ndarray:
+        """The raw outputs (B, out) of sub-network ``name`` for a batch of observations (B, …);
+        the same numbers as :meth:`forward` row by row, in a handful of matrix products."""
+        sub = self._nets[name]
+        x = np.asarray(observations, dtype=np.float32)
+        b = x.shape[0]
+        if sub.conv_weight is not None:
+            assert sub.conv_bias is not None and sub.index is not None
+            c, h, w = self.spec.input_shape
+            pad = sub.spec.conv_kernel // 2
+            padded = np.zeros((b, c, h + 2 * pad, w + 2 * pad), dtype=np.float32)
+            padded[:, :, pad:pad + h, pad:pad + w] = x.reshape(b, c, h, w)
+            patches = padded.reshape(b, -1)[:, sub.index]  # (B, c·k·k, h·w)
+            x = self._act(np.matmul(sub.conv_weight, patches) + sub.conv_bias[:, None])
+        x = x.reshape(b, -1)
+        last = len(sub.weights) - 1
+        for i, (weight, bias) in enumerate(zip(sub.weights, sub.biases, strict=True)):
+            x = x @ weight.T + bias
+            if i < last:
+                x = self._act(x)
+        return x
+
     def logits(self, observation: np.ndarray) -> np.ndarray:
         """Action logits of the policy head."""
         return self.forward("policy", observation)
@@ -145,6 +167,16 @@ def sample_action(logits: np.ndarray, rng: np.random.Generator) -> tuple[int, fl
     action = int(np.searchsorted(cdf, rng.random() * cdf[-1], side="right"))
     action = min(action, len(logits) - 1)
     return action, float(logp[action])
+
+
+def sample_actions(logits: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One action per row of ``logits`` (B, A), each drawn from its softmax with one uniform draw
+    (B draws in all, as :func:`sample_action` row by row would take)."""
+    z = logits - logits.max(-1, keepdims=True)
+    cdf = np.cumsum(np.exp(z), -1)
+    u = rng.random(len(logits)) * cdf[:, -1]
+    chosen = (cdf <= u[:, None]).sum(-1)
+    return np.minimum(chosen, logits.shape[-1] - 1).astype(np.int64)
 
 
 class PolicyActor:

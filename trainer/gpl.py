@@ -42,7 +42,7 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -52,7 +52,8 @@ from torch import Tensor, nn
 from policy_store.networks import SPEC_FORMAT, NetworkSpec, SubnetSpec, parse_spec
 from trainer import envs
 from trainer.config import from_table
-from trainer.fast import FastNetwork, PolicyActor
+from trainer.envs.foraging import coordinate_views
+from trainer.fast import FastNetwork, sample_actions
 
 State = tuple[Tensor, Tensor, Tensor, Tensor]
 """LSTM states per agent: (h, c) of the value's type net, then (h, c) of the agent model's; each
@@ -60,6 +61,12 @@ State = tuple[Tensor, Tensor, Tensor, Tensor]
 
 LEARNER = 0
 """The learner is the first agent of every row."""
+
+TURNOVERS = ("chance", "timers")
+"""How teammates enter and leave an open episode (``GPLConfig.turnover``)."""
+
+OBSERVATIONS = ("grid", "coordinates")
+"""What GPL's type inference reads of each agent (``GPLConfig.observation``)."""
 
 
 @dataclass(frozen=True)
@@ -82,7 +89,11 @@ class GPLConfig:
     epsilon_end: float = 0.05
     """ε once annealed."""
     epsilon_fraction: float = 0.5
-    """Share of the episode budget over which ε falls linearly from start to end."""
+    """Share of the budget (env steps with ``env_steps``, else episodes) over which ε falls
+    linearly from start to end."""
+    env_steps: int = 0
+    """The budget in env steps (the transitions of all parallel episodes together): training stops
+    there and ε anneals over it, whatever the machine's speed. 0: the job's episode budget."""
     model_loss_weight: float = 1.0
     """Weight of the agent model's cross-entropy beside the Q-learning loss."""
     max_grad_norm: float = 10.0
@@ -95,9 +106,26 @@ class GPLConfig:
     """Chance per step that a present teammate leaves the field."""
     enter_probability: float = 0.01
     """Chance per step that an absent teammate enters (at a random free cell, a random level)."""
+    turnover: str = "chance"
+    """How teammates come and go: ``chance`` (each step, ``leave_probability`` and
+    ``enter_probability``) or ``timers`` (GPL's open LBF: a teammate stays a number of steps drawn
+    from ``stay_steps``, then leaves as long as two agents remain, and enters again, with a new
+    cell and level, ``absent_steps`` later if a slot is free)."""
+    stay_steps: tuple[int, ...] = (10, 19)
+    """``timers``: the inclusive range a teammate's stay is drawn from."""
+    absent_steps: tuple[int, ...] = (15, 24)
+    """``timers``: the inclusive range a teammate's absence is drawn from."""
+    observation: str = "grid"
+    """What type inference reads of each agent: ``grid``, its task view (4 × F × F); or
+    ``coordinates``, the raw numbers GPL's authors use: its own (row, col, level) and every food's
+    (``trainer.envs.foraging.coordinate_views``). A ``gpl`` network whose input is 1-D reads
+    coordinates."""
     team_reward: bool = True
     """The learner is paid the food the whole team loads (ad hoc teamwork optimises the team's
     return); false: only the food it loads itself. Its step penalty applies either way."""
+    full_food: bool = False
+    """Without ``team_reward``: each load the learner takes part in pays it the food's whole level
+    (GPL's open LBF pays every loader so), not its level-weighted share (lbforaging's)."""
     encoder_hidden: tuple[int, ...] = (128,)
     """Hidden layers of the MLP that encodes an agent's observation before its LSTM."""
     type_dim: int = 64
@@ -110,6 +138,12 @@ class GPLConfig:
     """Hidden layers of the agent model's edge and node MLPs."""
     message_dim: int = 32
     """Size of the agent model's edge messages."""
+    eval_every: int = 0
+    """Env steps between two greedy evaluations during training (0: none). Each plays
+    ``eval_episodes`` open episodes on seeds of its own (the training's random streams untouched)
+    and records the mean return: the greedy-return curve of the metadata."""
+    eval_episodes: int = 8
+    """Open episodes of each greedy evaluation."""
     torch_threads: int = 1
     """Torch threads while training (one: jobs run side by side, one per core)."""
     time_limit_s: float = 0.0
@@ -123,11 +157,21 @@ class GPLConfig:
         if self.learning_rate <= 0 or self.target_tau <= 0 or self.target_tau > 1:
             raise ValueError("learning_rate must be positive and target_tau in (0, 1]")
         for name in ("parallel_envs", "update_every", "type_dim", "pair_rank", "message_dim",
-                     "torch_threads", "min_agents"):
+                     "torch_threads", "min_agents", "eval_episodes"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1")
-        if self.time_limit_s < 0:
-            raise ValueError("time_limit_s must be non-negative")
+        for name in ("time_limit_s", "env_steps", "eval_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative")
+        if self.turnover not in TURNOVERS:
+            raise ValueError(f"turnover must be one of {list(TURNOVERS)}, got {self.turnover!r}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {list(OBSERVATIONS)}, got {self.observation!r}")
+        for name in ("stay_steps", "absent_steps"):
+            span = tuple(int(v) for v in getattr(self, name))
+            if len(span) != 2 or not 1 <= span[0] <= span[1]:
+                raise ValueError(f"{name} must be [low, high] with 1 <= low <= high")
+            object.__setattr__(self, name, span)
         if self.max_agents < self.min_agents:
             raise ValueError("max_agents must be at least min_agents")
         for name in ("epsilon_start", "epsilon_end", "epsilon_fraction", "leave_probability",
@@ -146,10 +190,10 @@ class GPLConfig:
         """JSON-able, as kept in the version's metadata."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
-    def epsilon(self, episodes_done: int, budget: int) -> float:
-        """ε after ``episodes_done`` of ``budget`` episodes."""
+    def epsilon(self, done: int, budget: int) -> float:
+        """ε after ``done`` of ``budget`` (env steps or episodes)."""
         span = max(1.0, self.epsilon_fraction * budget)
-        frac = min(1.0, episodes_done / span)
+        frac = min(1.0, done / span)
         return self.epsilon_start + frac * (self.epsilon_end - self.epsilon_start)
 
 
@@ -351,23 +395,45 @@ class OpenForaging:
     ``slots`` agents at most, the learner always in slot 0. The game is the project's foraging
     env (lbforaging underneath); a teammate that leaves has its lbforaging player taken off the
     field, one that enters gets a new player on a random free cell with a random level. Views are
-    the env's own task views of whoever is present.
+    the env's own task views of whoever is present. Teammates come and go by ``turnover``
+    (``GPLConfig.turnover``): by chance each step, or by timers.
     """
 
     def __init__(self, slots: int, options: dict[str, Any], rng: np.random.Generator, *,
                  min_agents: int = 1, leave_probability: float = 0.0,
-                 enter_probability: float = 0.0) -> None:
+                 enter_probability: float = 0.0, turnover: str = "chance",
+                 stay_steps: tuple[int, ...] = (10, 19), absent_steps: tuple[int, ...] = (15, 24),
+                 observation: str = "grid") -> None:
+        if turnover not in TURNOVERS:
+            raise ValueError(f"turnover must be one of {list(TURNOVERS)}, got {turnover!r}")
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {list(OBSERVATIONS)}, got {observation!r}")
         opts = {k: v for k, v in options.items() if k not in ("n_agents", "goals")}
         self.env = envs.make("foraging", n_agents=slots, **opts)
         self.slots, self.rng = slots, rng
         self.min_agents = min(min_agents, slots)
         self.leave_probability, self.enter_probability = leave_probability, enter_probability
+        self.turnover, self.stay_steps, self.absent_steps = turnover, stay_steps, absent_steps
         self.view_shape = tuple(self.env.spec().observation_shapes["task"])
+        self.observation = observation
+        self.input_shape = (self.view_shape if observation == "grid"
+                            else (3 + 3 * int(self.env.food_count),))
+        """What the GPL network reads of each slot (:meth:`inputs`)."""
         self.max_steps = self.env.max_steps
         self.step_penalty = self.env.step_penalty
         self.players: list[Any] = []
         self.present = np.zeros(slots, dtype=bool)
+        self.timer = np.zeros(slots, dtype=np.int64)
+        """``timers``: steps a present teammate still stays, or an absent one still waits."""
         self.t = 0
+
+    @classmethod
+    def for_config(cls, config: GPLConfig, options: dict[str, Any], rng: np.random.Generator) -> OpenForaging:
+        """The open episode ``config`` trains in."""
+        return cls(config.max_agents, options, rng, min_agents=config.min_agents,
+                   leave_probability=config.leave_probability, enter_probability=config.enter_probability,
+                   turnover=config.turnover, stay_steps=config.stay_steps, absent_steps=config.absent_steps,
+                   observation=config.observation)
 
     def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """A new episode with a random team size in [min_agents, slots]; (views, mask)."""
@@ -381,9 +447,15 @@ class OpenForaging:
         self.present[0] = True
         if size > 1:
             self.present[1 + self.rng.permutation(self.slots - 1)[:size - 1]] = True
+        if self.turnover == "timers":
+            for s in range(1, self.slots):
+                self.timer[s] = self._draw(self.stay_steps if self.present[s] else self.absent_steps)
         self._sync()
         self.t = 0
         return self.observe(), self.present.copy()
+
+    def _draw(self, span: tuple[int, ...]) -> int:
+        return int(self.rng.integers(span[0], span[1] + 1))
 
     def _sync(self) -> None:
         lbf = self.env.lbf
@@ -396,48 +468,79 @@ class OpenForaging:
         out[self.present] = self.env._observe()  # the env's own view builder, on who is present
         return out
 
-    def step(self, actions: Sequence[int] | np.ndarray) -> tuple[np.ndarray, list[float], bool, bool]:
-        """Act for the present slots; (food loaded per slot, terminated, truncated).
+    def inputs(self, views: np.ndarray) -> np.ndarray:
+        """(slots, *input_shape): what the GPL network reads of each slot (zeros for absent ones),
+        given this step's task views from :meth:`observe`."""
+        if self.observation == "grid":
+            return views
+        out = np.zeros((self.slots, *self.input_shape), dtype=np.float32)
+        out[self.present] = coordinate_views(self.env.lbf, int(self.env.food_count))
+        return out
+
+    def step(self, actions: Sequence[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+        """Act for the present slots; (each slot's share of the food loaded, the whole level of the
+        food each slot helped load, terminated, truncated).
 
         Call :meth:`change_team` and :meth:`observe` after it for the next step's team and views.
         """
         lbf = self.env.lbf
         present = np.flatnonzero(self.present)
+        before = lbf.field.copy()
         _, rewards, _, _, _ = lbf.step(tuple(int(actions[int(s)]) for s in present))
-        food = np.zeros(self.slots)
+        food, full = np.zeros(self.slots), np.zeros(self.slots)
         total = float(lbf._food_spawned)  # lbforaging normalises by the food spawned: undone here
+        eaten = (before > 0) & (lbf.field == 0)
         for s, r in zip(present, rewards, strict=True):
-            food[s] = round(r * total, 9) if r > 0 else 0.0
+            if r > 0:
+                food[s] = round(r * total, 9)
+                full[s] = _loaded_level(before, eaten, self.players[s].position)
         self.t += 1
         terminated = int(lbf.field.sum()) == 0
         truncated = not terminated and self.t >= self.max_steps
-        return food, list(food), terminated, truncated
+        return food, full, terminated, truncated
 
     def change_team(self) -> list[int]:
-        """Teammates leave and enter at random; the slots that entered (their history restarts)."""
-        entered: list[int] = []
-        if self.leave_probability == 0.0 and self.enter_probability == 0.0:
-            return entered
-        left = np.zeros(self.slots, dtype=bool)
-        for s in range(1, self.slots):
-            if self.present[s] and self.rng.random() < self.leave_probability:
-                self.present[s] = False
-                left[s] = True
-        lbf = self.env.lbf
-        for s in range(1, self.slots):
-            if self.present[s] or left[s] or self.rng.random() >= self.enter_probability:
-                continue
-            cell = self._free_cell()
-            if cell is None:
-                continue
-            player = self.players[s]
-            level = int(self.rng.integers(self.env.min_player_level, self.env.max_player_level + 1))
-            player.setup(cell, level, lbf.field_size)
-            self.present[s] = True
-            entered.append(s)
-        if left.any() or entered:
+        """Teammates leave and enter; the slots that entered (their history restarts)."""
+        if self.turnover == "timers":
+            leaving, entering = self._by_timers()
+        elif self.leave_probability == 0.0 and self.enter_probability == 0.0:
+            return []
+        else:
+            leaving = [s for s in range(1, self.slots)
+                       if self.present[s] and self.rng.random() < self.leave_probability]
+            self.present[leaving] = False
+            entering = [s for s in range(1, self.slots)
+                        if not self.present[s] and s not in leaving
+                        and self.rng.random() < self.enter_probability]
+        entered = [s for s in entering if self._enter(s)]
+        if leaving or entered:
             self._sync()
         return entered
+
+    def _by_timers(self) -> tuple[list[int], list[int]]:
+        """GPL's open LBF: stays and absences run down; those due leave while two agents remain
+        (the learner keeps a teammate), those due enter while a slot of the team is free."""
+        self.timer[1:] -= 1
+        due = [s for s in range(1, self.slots) if self.present[s] and self.timer[s] <= 0]
+        leaving = due[:max(0, int(self.present.sum()) - 2)]  # the rest stay until a later step
+        for s in leaving:
+            self.present[s] = False
+            self.timer[s] = self._draw(self.absent_steps)
+        entering = [s for s in range(1, self.slots)
+                    if not self.present[s] and s not in leaving and self.timer[s] <= 0]
+        return leaving, entering
+
+    def _enter(self, slot: int) -> bool:
+        """A new player for ``slot`` on a random free cell with a random level; false if none is free."""
+        cell = self._free_cell()
+        if cell is None:
+            return False
+        level = int(self.rng.integers(self.env.min_player_level, self.env.max_player_level + 1))
+        self.players[slot].setup(cell, level, self.env.lbf.field_size)
+        self.present[slot] = True
+        if self.turnover == "timers":
+            self.timer[slot] = self._draw(self.stay_steps)
+        return True
 
     def _free_cell(self) -> tuple[int, int] | None:
         lbf = self.env.lbf
@@ -450,10 +553,28 @@ class OpenForaging:
         r, c = cells[int(self.rng.integers(len(cells)))]
         return int(r), int(c)
 
+    def reward(self, config: GPLConfig, food: np.ndarray, full: np.ndarray) -> float:
+        """The learner's reward for a step (``config``'s team_reward and full_food), less its step
+        penalty."""
+        if config.team_reward:
+            paid = float(food.sum())
+        else:
+            paid = float(full[LEARNER] if config.full_food else food[LEARNER])
+        return paid - self.step_penalty
+
     @property
     def cleared(self) -> bool:
         """All food loaded."""
         return int(self.env.lbf.field.sum()) == 0
+
+
+def _loaded_level(before: np.ndarray, eaten: np.ndarray, position: tuple[int, int]) -> float:
+    """The level of the food a loader next to ``position`` took this step (the highest, should two
+    foods beside it have gone at once)."""
+    r, c = position
+    levels = [before[y, x] for y, x in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1))
+              if 0 <= y < before.shape[0] and 0 <= x < before.shape[1] and eaten[y, x]]
+    return float(max(levels, default=0.0))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -472,6 +593,8 @@ class GPLResult:
     team_sizes: list[float] = field(default_factory=list)
     """Mean number of agents present over each episode."""
     updates: list[dict[str, float]] = field(default_factory=list)
+    evaluations: list[dict[str, float]] = field(default_factory=list)
+    """Greedy evaluations during training (``GPLConfig.eval_every``): env steps, mean return."""
     env_steps: int = 0
     wall_time_s: float = 0.0
 
@@ -492,11 +615,16 @@ class GPLResult:
 ProgressCallback = Callable[[dict[str, float]], None]
 
 
-def _teammate_actions(world: OpenForaging, views: np.ndarray, actor: PolicyActor) -> np.ndarray:
-    actions = np.zeros(world.slots, dtype=np.int64)
-    for s in np.flatnonzero(world.present):
-        if s != LEARNER:
-            actions[s] = actor(views[s])
+def teammate_actions(task_policy: FastNetwork, views: np.ndarray, mask: np.ndarray,
+                     rng: np.random.Generator, *, learner: bool = False) -> np.ndarray:
+    """(B, slots) actions of rows' views (B, slots, *view) and who is present (B, slots): every
+    present teammate samples the task policy, all of them in one batched forward. The learner's
+    column is 0 unless ``learner``, when it samples the task policy too."""
+    actions = np.zeros(mask.shape, dtype=np.int64)
+    acting = np.array(mask, dtype=bool)
+    acting[:, LEARNER] = learner
+    if acting.any():
+        actions[acting] = sample_actions(task_policy.forward_many("policy", views[acting]), rng)
     return actions
 
 
@@ -509,10 +637,28 @@ def _zero_rows(state: State, rows: Sequence[int]) -> State:
     return out  # type: ignore[return-value]
 
 
+@dataclass
+class _Window:
+    """What the learner saw since its last gradient step."""
+
+    preds: list[Tensor] = field(default_factory=list)
+    """Per step, (P,): the joint value of the joint action taken."""
+    targets: list[Tensor] = field(default_factory=list)
+    """Per step, (P,): its TD target."""
+    ces: list[tuple[Tensor, int]] = field(default_factory=list)
+    """Per step: the agent model's summed cross-entropy and the teammates it covers."""
+    hits: int = 0
+    count: int = 0
+    steps: int = 0
+
+
 def train_gpl(task_policy: FastNetwork, config: GPLConfig, *, env_options: dict[str, Any],
-              episodes: int, seed: int, progress: ProgressCallback | None = None) -> GPLResult:
+              episodes: int = 0, seed: int, progress: ProgressCallback | None = None) -> GPLResult:
     """Train GPL-Q as ``agent_0`` beside teammates running ``task_policy`` (sampled), entering and
-    leaving; ``episodes`` finished episodes in all. Deterministic given ``seed``."""
+    leaving. The budget is ``config.env_steps`` env steps when set, else ``episodes`` finished
+    episodes. Deterministic given ``seed``."""
+    if config.env_steps == 0 and episodes < 1:
+        raise ValueError("a GPL run needs a budget: episodes, or env_steps in its config")
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
@@ -525,18 +671,22 @@ def _train(task_policy: FastNetwork, config: GPLConfig, env_options: dict[str, A
            seed: int, progress: ProgressCallback | None) -> GPLResult:
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 31])
+    team_rng = np.random.default_rng([seed, 33])
     p, slots = config.parallel_envs, config.max_agents
-    worlds = [OpenForaging(slots, env_options, np.random.default_rng([seed, 32, k]),
-                           min_agents=config.min_agents, leave_probability=config.leave_probability,
-                           enter_probability=config.enter_probability) for k in range(p)]
-    actor = PolicyActor(task_policy, np.random.default_rng([seed, 33]))
-    spec = gpl_spec(worlds[0].view_shape, task_policy.spec.networks["policy"].output, config)
+    worlds = [OpenForaging.for_config(config, env_options, np.random.default_rng([seed, 32, k]))
+              for k in range(p)]
+    spec = gpl_spec(worlds[0].input_shape, task_policy.spec.networks["policy"].output, config)
     net = GPLNetwork(parse_spec(spec))
     target = copy.deepcopy(net)
     for param in target.parameters():
         param.requires_grad_(False)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     result = GPLResult(net, spec, config)
+    by_steps = config.env_steps > 0
+    budget = config.env_steps if by_steps else episodes
+
+    def done() -> int:
+        return result.env_steps if by_steps else len(result.returns)
 
     started = 0
 
@@ -545,10 +695,12 @@ def _train(task_policy: FastNetwork, config: GPLConfig, env_options: dict[str, A
         started += 1
         return seed * 1_000_003 + started
 
-    views = np.zeros((p, slots, *worlds[0].view_shape), dtype=np.float32)
+    views = np.zeros((p, slots, *worlds[0].view_shape), dtype=np.float32)  # the teammates'
+    inputs = np.zeros((p, slots, *worlds[0].input_shape), dtype=np.float32)  # the network's
     masks = np.zeros((p, slots), dtype=bool)
     for k, w in enumerate(worlds):
         views[k], masks[k] = w.reset(next_seed())
+        inputs[k] = w.inputs(views[k])
     state, tstate = net.initial_state(p, slots), target.initial_state(p, slots)
     ep_return = np.zeros(p)
     ep_agents = np.zeros(p)
@@ -557,16 +709,13 @@ def _train(task_policy: FastNetwork, config: GPLConfig, env_options: dict[str, A
     prev_reward = torch.zeros(p)
     prev_end = torch.zeros(p)  # 1: terminal (no bootstrap)
     prev_boot: dict[int, float] = {}  # rows truncated: the bootstrap value of their final state
-    window_pred: list[Tensor] = []
-    window_target: list[Tensor] = []
-    window_ce: list[tuple[Tensor, int]] = []  # summed cross-entropy, samples
-    window_hits = window_count = 0
-    steps_in_window = 0
+    window = _Window()
+    next_eval = config.eval_every
     start = time.perf_counter()
-    while len(result.returns) < episodes:
+    while done() < budget:
         if config.time_limit_s and time.perf_counter() - start > config.time_limit_s:
             break
-        obs_t = torch.from_numpy(views.copy())  # a copy: autograd keeps it, views change in place
+        obs_t = torch.from_numpy(inputs.copy())  # a copy: autograd keeps it, inputs change in place
         mask_t = torch.from_numpy(masks.copy())
         with torch.no_grad():
             tout, tstate = target(obs_t, mask_t, tstate)
@@ -574,22 +723,21 @@ def _train(task_policy: FastNetwork, config: GPLConfig, env_options: dict[str, A
         if prev_pred is not None:
             for row, value in prev_boot.items():
                 boot[row] = value
-            window_pred.append(prev_pred)
-            window_target.append(prev_reward + config.gamma * (1.0 - prev_end) * boot)
-        if steps_in_window >= config.update_every and window_pred:
-            stats = _update(net, target, optimizer, config, window_pred, window_target, window_ce)
-            stats["model_accuracy"] = window_hits / max(1, window_count)
-            stats["epsilon"] = config.epsilon(len(result.returns), episodes)
+            window.preds.append(prev_pred)
+            window.targets.append(prev_reward + config.gamma * (1.0 - prev_end) * boot)
+        if window.steps >= config.update_every and window.preds:
+            stats = _update(net, target, optimizer, config, window)
+            stats["model_accuracy"] = window.hits / max(1, window.count)
+            stats["epsilon"] = config.epsilon(done(), budget)
             stats["env_steps"] = float(result.env_steps)
             stats["episodes"] = float(len(result.returns))
             result.updates.append(stats)
-            window_pred, window_target, window_ce = [], [], []
-            window_hits = window_count = steps_in_window = 0
+            window = _Window()
             state = (state[0].detach(), state[1].detach(), state[2].detach(), state[3].detach())
         out, state = net(obs_t, mask_t, state)
         # Teammates act by their task policies; the learner ε-greedily on its marginal values.
-        actions = np.stack([_teammate_actions(w, views[k], actor) for k, w in enumerate(worlds)])
-        eps = config.epsilon(len(result.returns), episodes)
+        actions = teammate_actions(task_policy, views, masks, team_rng)
+        eps = config.epsilon(done(), budget)
         greedy = out.q.detach().argmax(-1).numpy()
         for k in range(p):
             explore = rng.random() < eps
@@ -600,23 +748,23 @@ def _train(task_policy: FastNetwork, config: GPLConfig, env_options: dict[str, A
         teammates[:, LEARNER] = False
         if teammates.any():
             logits = out.model_logits[teammates]
-            window_ce.append((nn.functional.cross_entropy(logits, actions_t[teammates], reduction="sum"),
-                              int(teammates.sum())))
-            window_hits += int((logits.detach().argmax(-1) == actions_t[teammates]).sum())
-            window_count += int(teammates.sum())
+            window.ces.append((nn.functional.cross_entropy(logits, actions_t[teammates], reduction="sum"),
+                               int(teammates.sum())))
+            window.hits += int((logits.detach().argmax(-1) == actions_t[teammates]).sum())
+            window.count += int(teammates.sum())
         reward = np.zeros(p)
         end = np.zeros(p)
         prev_boot = {}
         reset_rows: list[int] = []
         for k, w in enumerate(worlds):
-            food, _, terminated, truncated = w.step(actions[k])
-            reward[k] = (food.sum() if config.team_reward else food[LEARNER]) - w.step_penalty
+            food, full, terminated, truncated = w.step(actions[k])
+            reward[k] = w.reward(config, food, full)
             ep_return[k] += reward[k]
             ep_agents[k] += w.present.sum()
             result.env_steps += 1
             if terminated or truncated:
                 if truncated:  # the time limit is not a terminal: bootstrap from the final state
-                    final = torch.from_numpy(w.observe()[None])
+                    final = torch.from_numpy(w.inputs(w.observe())[None])
                     with torch.no_grad():
                         fout, _ = target(final, torch.from_numpy(w.present[None].copy()),
                                          (tstate[0][k:k + 1], tstate[1][k:k + 1],
@@ -635,19 +783,27 @@ def _train(task_policy: FastNetwork, config: GPLConfig, env_options: dict[str, A
                 if entered:
                     state = _zero_rows_slots(state, k, entered)
                     tstate = _zero_rows_slots(tstate, k, entered)
+            inputs[k] = w.inputs(views[k])
         state, tstate = _zero_rows(state, reset_rows), _zero_rows(tstate, reset_rows)
         prev_reward = torch.from_numpy(reward).float()
         prev_end = torch.from_numpy(end).float()
-        steps_in_window += 1
-        if progress is not None and steps_in_window == 1 and len(result.updates) % 25 == 1:
+        window.steps += 1
+        if config.eval_every and result.env_steps >= next_eval:
+            greedy_returns = open_returns(net, task_policy, config, env_options=env_options,
+                                          episodes=config.eval_episodes, seed=1_000 + seed)
+            result.evaluations.append({"env_steps": float(result.env_steps),
+                                       "greedy_return": float(np.mean(greedy_returns))})
+            next_eval += config.eval_every
+        if progress is not None and window.steps == 1 and len(result.updates) % 25 == 1:
             recent = result.returns[-20:]
             progress({"episodes": float(len(result.returns)), "env_steps": float(result.env_steps),
                       "steps_per_s": result.env_steps / max(time.perf_counter() - start, 1e-9),
                       "mean_return": float(np.mean(recent)) if recent else math.nan})
     result.wall_time_s = time.perf_counter() - start
-    result.returns = result.returns[:episodes]
-    result.completed = result.completed[:episodes]
-    result.team_sizes = result.team_sizes[:episodes]
+    if not by_steps:
+        result.returns = result.returns[:episodes]
+        result.completed = result.completed[:episodes]
+        result.team_sizes = result.team_sizes[:episodes]
     net.eval()
     return result
 
@@ -661,8 +817,8 @@ def _zero_rows_slots(state: State, row: int, slots: Sequence[int]) -> State:
 
 
 def _update(net: GPLNetwork, target: GPLNetwork, optimizer: torch.optim.Optimizer, config: GPLConfig,
-            preds: list[Tensor], targets: list[Tensor],
-            ces: list[tuple[Tensor, int]]) -> dict[str, float]:
+            window: _Window) -> dict[str, float]:
+    preds, targets, ces = window.preds, window.targets, window.ces
     pred, goal = torch.cat(preds), torch.cat(targets).detach()
     q_loss = nn.functional.mse_loss(pred, goal)
     model_loss = torch.stack([c for c, _ in ces]).sum() / sum(n for _, n in ces) if ces else torch.zeros(())
@@ -681,36 +837,56 @@ def _update(net: GPLNetwork, target: GPLNetwork, optimizer: torch.optim.Optimize
 # Acting (evaluation)
 
 
+BASELINES = ("random", "task")
+"""What acts for the learner in :func:`open_returns` without a network."""
+
+
 def open_returns(network: GPLNetwork | None, task_policy: FastNetwork, config: GPLConfig, *,
-                 env_options: dict[str, Any], episodes: int, seed: int) -> list[float]:
-    """The learner's returns over ``episodes`` open episodes (teams and arrivals as in training):
-    GPL acting greedily, or uniformly random actions with ``network=None`` (the baseline)."""
-    rng = np.random.default_rng([seed, 41])
-    world = OpenForaging(config.max_agents, env_options, np.random.default_rng([seed, 42]),
-                         min_agents=config.min_agents, leave_probability=config.leave_probability,
-                         enter_probability=config.enter_probability)
-    actor = PolicyActor(task_policy, np.random.default_rng([seed, 43]))
-    returns = []
-    for e in range(episodes):
-        views, mask = world.reset(seed * 7_919 + e)
-        gpl = GPLActor(network, 1, world.slots) if network is not None else None
-        total, done = 0.0, False
-        while not done:
-            actions = _teammate_actions(world, views, actor)
-            if gpl is not None:
-                actions[LEARNER] = int(gpl.act([0], views[None], mask[None])[0])
-            else:
-                actions[LEARNER] = int(rng.integers(task_policy.spec.networks["policy"].output))
-            food, _, terminated, truncated = world.step(actions)
-            total += (food.sum() if config.team_reward else food[LEARNER]) - world.step_penalty
-            done = terminated or truncated
-            if not done:
-                entered = world.change_team()
-                if gpl is not None and entered:
-                    gpl.state = _zero_rows_slots(gpl.state, 0, entered)
-                views, mask = world.observe(), world.present.copy()
-        returns.append(total)
-    return returns
+                 env_options: dict[str, Any], episodes: int, seed: int, baseline: str = "random",
+                 agents: int | None = None) -> list[float]:
+    """The learner's returns over ``episodes`` open episodes played side by side, teams coming and
+    going as ``config`` trains (with ``agents``: a fixed team of that many, nobody entering or
+    leaving). GPL acts greedily; with ``network=None`` the ``baseline`` acts: uniformly random
+    actions, or the teammates' task policy (sampled). The return is ``config``'s reward."""
+    if baseline not in BASELINES:
+        raise ValueError(f"baseline must be one of {list(BASELINES)}, got {baseline!r}")
+    if agents is not None:
+        config = replace(config, max_agents=agents, min_agents=agents, leave_probability=0.0,
+                         enter_probability=0.0, turnover="chance")
+    worlds = [OpenForaging.for_config(config, env_options, np.random.default_rng([seed, 42, e]))
+              for e in range(episodes)]
+    rng, team_rng = np.random.default_rng([seed, 41]), np.random.default_rng([seed, 43])
+    views = np.zeros((episodes, config.max_agents, *worlds[0].view_shape), dtype=np.float32)
+    inputs = np.zeros((episodes, config.max_agents, *worlds[0].input_shape), dtype=np.float32)
+    masks = np.zeros((episodes, config.max_agents), dtype=bool)
+    for e, w in enumerate(worlds):
+        views[e], masks[e] = w.reset(seed * 7_919 + e)
+        inputs[e] = w.inputs(views[e])
+    gpl = GPLActor(network, episodes, config.max_agents) if network is not None else None
+    actions_count = task_policy.spec.networks["policy"].output
+    totals = np.zeros(episodes)
+    live = np.ones(episodes, dtype=bool)
+    while live.any():
+        rows = [int(e) for e in np.flatnonzero(live)]
+        actions = teammate_actions(task_policy, views[rows], masks[rows], team_rng,
+                                   learner=gpl is None and baseline == "task")
+        if gpl is not None:
+            actions[:, LEARNER] = gpl.act(rows, inputs[rows], masks[rows])
+        elif baseline == "random":
+            actions[:, LEARNER] = rng.integers(actions_count, size=len(rows))
+        for i, e in enumerate(rows):
+            w = worlds[e]
+            food, full, terminated, truncated = w.step(actions[i])
+            totals[e] += w.reward(config, food, full)
+            if terminated or truncated:
+                live[e] = False
+                continue
+            entered = w.change_team()
+            if gpl is not None and entered:
+                gpl.state = _zero_rows_slots(gpl.state, e, entered)
+            views[e], masks[e] = w.observe(), w.present
+            inputs[e] = w.inputs(views[e])
+    return [float(v) for v in totals]
 
 
 class GPLActor:

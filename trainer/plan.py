@@ -222,11 +222,13 @@ def parse_plan(raw: dict[str, Any], *, source: str = "plan") -> Plan:
             job_id = f"{kind}/{goal}/seed{seed}" if goal else f"{kind}/seed{seed}"
             options = base_options | _table(section, "env_options", where)
             fit = _table(section, "fit", where) if kind == "goal_inference" else {}
-            episodes = _episodes(section, where, goal)
+            gpl = _gpl_settings(section, where) if kind == "gpl" else {}
+            # GPL's budget may be in env steps alone (its gpl.env_steps); then no episode count.
+            steps_only = bool(gpl.get("env_steps")) and "episodes" not in section
+            episodes = 0 if steps_only else _episodes(section, where, goal)
             inputs = {g: task_ids[g].fingerprint for g in needs}
             payload = {"plan": name, "env": env_name, "job": job_id, "episodes": episodes,
                        "options": options, "ppo": ppo, "network": network, "fit": fit, "inputs": inputs}
-            gpl = _gpl_settings(section, where) if kind == "gpl" else {}
             if kind == "gpl":  # only here: the other kinds' fingerprints stay as they were
                 payload["gpl"] = gpl
             if env_revision > 1:  # an env's revision 1 keeps the fingerprints from before revisions

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from policy_store.networks import paper_spec, parse_spec
-from trainer.fast import FastNetwork, PolicyActor, log_softmax, sample_action
+from trainer.fast import FastNetwork, PolicyActor, log_softmax, sample_action, sample_actions
 from trainer.ppo import init_network
 
 
@@ -29,6 +29,12 @@ def test_fast_forward_equals_the_torch_module(shape: tuple[int, ...], conv: bool
         assert fast.value(x) == pytest.approx(float(out["value"][0, 0]), rel=1e-4, abs=1e-5)
         logits, value = fast.logits_and_value(x)  # the shared patch matrix changes nothing
         assert np.array_equal(logits, fast.logits(x)) and value == fast.value(x)
+    batch = rng.random((7, *shape), dtype=np.float32)  # the batched forward, row by row
+    for name in ("policy", "value"):
+        many = fast.forward_many(name, batch)
+        assert many.shape == (7, 5 if name == "policy" else 1)
+        for row, x in zip(many, batch, strict=True):
+            np.testing.assert_allclose(row, fast.forward(name, x), rtol=1e-5, atol=1e-6)
 
 
 def test_views_of_the_module_follow_in_place_updates() -> None:
@@ -50,6 +56,18 @@ def test_sampling_follows_the_softmax() -> None:
     np.testing.assert_allclose(freq, [0.1, 0.6, 0.3], atol=0.015)
     action, logp = draws[0]
     assert logp == pytest.approx(log_softmax(logits)[action])
+
+
+def test_batched_sampling_follows_each_rows_softmax_and_takes_one_draw_a_row() -> None:
+    rows = np.log(np.array([[0.1, 0.6, 0.3], [0.7, 0.2, 0.1], [1 / 3, 1 / 3, 1 / 3]]))
+    rng = np.random.default_rng(0)
+    draws = np.stack([sample_actions(rows + 4.0, rng) for _ in range(20_000)])  # shift-invariant
+    for r, row in enumerate(rows):
+        freq = np.bincount(draws[:, r], minlength=3) / len(draws)
+        np.testing.assert_allclose(freq, np.exp(row), atol=0.015)
+    a, b = np.random.default_rng(9), np.random.default_rng(9)  # the same draws as row by row
+    batched = sample_actions(np.tile(rows, (50, 1)), a)
+    assert list(batched) == [sample_action(row, b)[0] for row in np.tile(rows, (50, 1))]
 
 
 def test_greedy_actor_takes_the_most_probable_action() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from trainer.gpl import (
     load_network,
     marginal_q,
     open_returns,
+    teammate_actions,
     train_gpl,
 )
 from trainer.plan import InlineExecutor, parse_plan, run_plan
@@ -140,6 +142,161 @@ def test_open_foraging_teammates_enter_and_leave() -> None:
     assert len(sizes) >= 3
 
 
+def test_timers_turn_the_team_over_as_gpls_open_lbf_does() -> None:
+    """Stays of 10-19 steps, absences of 15-24, never fewer than two agents once two are present."""
+    world = OpenForaging(5, {"max_steps": 400}, np.random.default_rng(1), min_agents=2,
+                         turnover="timers")
+    _, mask = world.reset(0)
+    history = [mask.copy()]
+    for _ in range(300):
+        _, _, terminated, truncated = world.step(np.zeros(5, dtype=np.int64))
+        if terminated or truncated:
+            break
+        world.change_team()
+        mask = world.present.copy()
+        assert mask[0] and mask.sum() >= 2
+        assert len(world.env.lbf.players) == int(mask.sum())
+        history.append(mask)
+    runs = {True: [], False: []}  # lengths of each teammate's completed stays and absences
+    h = np.array(history)
+    for slot in range(1, 5):
+        values, start = h[:, slot], 0
+        for t in range(1, len(values)):
+            if values[t] != values[t - 1]:
+                if start > 0:  # the first run may have started before the episode
+                    runs[bool(values[t - 1])].append(t - start)
+                start = t
+    assert len(runs[True]) >= 10 and len(runs[False]) >= 10
+    # A stay ends when due unless only two are left (then later); an absence ends when due.
+    assert min(runs[True]) >= 10 and np.median(runs[True]) <= 19
+    assert min(runs[False]) >= 15 and max(runs[False]) <= 24
+    with pytest.raises(ValueError, match="turnover"):
+        OpenForaging(3, {}, np.random.default_rng(0), turnover="sometimes")
+    with pytest.raises(ValueError, match="stay_steps"):
+        GPLConfig(stay_steps=(5, 2))
+
+
+def test_coordinates_are_each_agents_cell_and_level_then_the_food_left() -> None:
+    from trainer import envs
+
+    env = envs.make("foraging", n_agents=3, food_count=4)
+    env.reset(seed=5)
+    lbf = env.lbf
+    foods = [(r, c, lbf.field[r, c]) for r in range(8) for c in range(8) if lbf.field[r, c]]
+    for i, agent in enumerate(env.possible_agents):
+        x = env.coordinate_observation(agent)
+        player = lbf.players[i]
+        assert x.shape == (15,) and tuple(x[:3]) == (*player.position, player.level)
+        assert [tuple(f) for f in x[3:].reshape(4, 3)][:len(foods)] == foods  # row-major
+    r, c, _ = foods[0]
+    lbf.field[r, c] = 0  # eaten: the rest move up a slot, the last is padded
+    x = env.coordinate_observation("agent_0").reshape(-1, 3)
+    assert [tuple(f) for f in x[1:len(foods)]] == foods[1:] and tuple(x[len(foods)]) == (-1, -1, 0)
+    world = OpenForaging(4, TINY, np.random.default_rng(0), observation="coordinates")
+    views, mask = world.reset(0)
+    inputs = world.inputs(views)
+    assert world.input_shape == (6,) and inputs.shape == (4, 6)
+    assert not inputs[~mask].any() and (inputs[mask, 2] >= 1).all()  # levels of those present
+    result = train_gpl(_teammate(), GPLConfig(**SMALL_NET, parallel_envs=2, max_agents=3, env_steps=60,
+                                              observation="coordinates"), env_options=TINY, seed=0)
+    assert result.spec["input_shape"] == [6] and result.updates
+    with pytest.raises(ValueError, match="observation"):
+        GPLConfig(observation="pixels")
+
+
+def test_every_loader_is_also_told_the_whole_level_of_the_food_it_loaded() -> None:
+    world = OpenForaging(3, {"field_size": 5, "food_count": 4, "max_steps": 60}, np.random.default_rng(0),
+                         min_agents=3)
+    rng = np.random.default_rng(1)
+    single_loads = shared = 0
+    for episode in range(40):
+        world.reset(episode)
+        done = False
+        while not done:
+            before = world.env.lbf.field.copy()
+            food, full, terminated, truncated = world.step(rng.choice([0, 1, 2, 3, 4, 5, 5, 5], size=3))
+            done = terminated or truncated
+            assert np.array_equal(full > 0, food > 0) and (full >= food - 1e-9).all()
+            eaten = before[(before > 0) & (world.env.lbf.field == 0)]
+            if len(eaten) == 1:  # one food went: its loaders' shares add up to its level
+                single_loads += 1
+                assert food.sum() == pytest.approx(eaten[0])
+                assert (full[food > 0] == eaten[0]).all()
+                shared += int((food > 0).sum() > 1)
+    assert single_loads >= 20 and shared >= 1
+    config = GPLConfig(team_reward=False, full_food=True)
+    paid = world.reward(config, np.array([0.5, 1.0, 0.0]), np.array([2.0, 2.0, 0.0]))
+    assert paid == pytest.approx(2.0 - world.step_penalty)
+    assert world.reward(replace(config, full_food=False), np.array([0.5, 1.0, 0.0]),
+                        np.array([2.0, 2.0, 0.0])) == pytest.approx(0.5 - world.step_penalty)
+    assert world.reward(replace(config, team_reward=True), np.array([0.5, 1.0, 0.0]),
+                        np.array([2.0, 2.0, 0.0])) == pytest.approx(1.5 - world.step_penalty)
+
+
+def test_teammates_act_in_one_batch_and_the_learner_only_when_asked() -> None:
+    mate = _teammate()
+    views = np.random.default_rng(0).random((3, 4, 4, 5, 5), dtype=np.float32)
+    mask = np.array([[1, 1, 0, 1], [1, 0, 0, 0], [1, 1, 1, 1]], dtype=bool)
+    actions = teammate_actions(mate, views, mask, np.random.default_rng(2))
+    assert not actions[~mask].any() and not actions[:, 0].any()
+    # Each present teammate's action is drawn from its own view's policy: a view whose policy puts
+    # all its mass on one action always gets that action.
+    tensors = {k: np.array(v) for k, v in init_tensors(mate.spec, 0).items()}
+    tensors["policy.output.weight"][:] = 0.0
+    tensors["policy.output.bias"][:] = [0, 0, 0, 30.0, 0, 0]
+    sure = FastNetwork(mate.spec, tensors)
+    actions = teammate_actions(sure, views, mask, np.random.default_rng(2), learner=True)
+    assert (actions[mask] == 3).all() and not actions[~mask].any()
+
+
+def test_a_budget_in_env_steps_stops_there_and_anneals_epsilon_over_it() -> None:
+    config = GPLConfig(**SMALL_NET, parallel_envs=4, max_agents=2, env_steps=600, update_every=2,
+                       epsilon_fraction=0.5)
+    result = train_gpl(_teammate(), config, env_options=TINY, seed=0)
+    assert 600 <= result.env_steps < 604  # the last step of every parallel episode
+    eps = [(u["env_steps"], u["epsilon"]) for u in result.updates]
+    assert eps[0][1] > 0.9 and eps[-1][1] == pytest.approx(config.epsilon_end)
+    # ε is the end value from half the budget (300 env steps) on, and above it before.
+    assert all(e == pytest.approx(0.05) for steps, e in eps if steps >= 300)
+    assert all(e > 0.06 for steps, e in eps if steps < 280)
+    with pytest.raises(ValueError, match="budget"):
+        train_gpl(_teammate(), GPLConfig(**SMALL_NET), env_options=TINY, seed=0)
+
+
+def test_greedy_evaluations_during_training_change_nothing_else() -> None:
+    base = GPLConfig(**SMALL_NET, parallel_envs=2, max_agents=2, env_steps=300, update_every=2)
+    plain = train_gpl(_teammate(), base, env_options=TINY, seed=3)
+    config = GPLConfig(**{**base.as_dict(), "eval_every": 100, "eval_episodes": 3})
+    watched = train_gpl(_teammate(), config, env_options=TINY, seed=3)
+    assert [e["env_steps"] for e in watched.evaluations] == [100.0, 200.0, 300.0]
+    assert all(np.isfinite(e["greedy_return"]) for e in watched.evaluations)
+    assert not plain.evaluations and plain.returns == watched.returns
+    a, b = plain.tensors(), watched.tensors()
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_open_returns_plays_fixed_teams_and_both_baselines() -> None:
+    mate = _teammate()
+    config = GPLConfig(**SMALL_NET, max_agents=3, leave_probability=0.2, enter_probability=0.2)
+    one = open_returns(None, mate, config, env_options=TINY, episodes=12, seed=1, agents=1)
+    again = open_returns(None, mate, config, env_options=TINY, episodes=12, seed=1, agents=1)
+    task = open_returns(None, mate, config, env_options=TINY, episodes=12, seed=1, agents=1,
+                        baseline="task")
+    assert one == again and one != task and len(one) == 12
+    # Alone (nobody enters, though config's teammates would): the team's food is the learner's.
+    own = open_returns(None, mate, replace(config, team_reward=False), env_options=TINY, episodes=12,
+                       seed=1, agents=1)
+    assert own == one
+    team = open_returns(None, mate, config, env_options=TINY, episodes=12, seed=1)
+    mine = open_returns(None, mate, replace(config, team_reward=False), env_options=TINY, episodes=12,
+                        seed=1)
+    assert sum(team) > sum(mine)  # in open teams the others load food too
+    gpl = open_returns(_network(), mate, config, env_options=TINY, episodes=4, seed=1, agents=3)
+    assert len(gpl) == 4
+    with pytest.raises(ValueError, match="baseline"):
+        open_returns(None, mate, config, env_options=TINY, episodes=2, seed=1, baseline="oracle")
+
+
 # -- learning ------------------------------------------------------------------------------------
 
 
@@ -214,19 +371,28 @@ def test_gpl_specs_are_checked() -> None:
         build_module(parsed)
 
 
-def test_the_gpl_method_evaluates_with_five_agents(tmp_path: Path) -> None:
+@pytest.mark.parametrize("reads", [(4, 8, 8), (15,)])  # the grid, or 4 foods' coordinates
+def test_the_gpl_method_evaluates_with_five_agents(tmp_path: Path, reads: tuple[int, ...]) -> None:
     store = _store(tmp_path, 8)
     task = parse_spec(paper_spec("task", [4, 8, 8], action_count=6))
     store.register("foraging", "task", "collect_food", encode_safetensors(init_tensors(task, 0)),
                    task.to_json(), actor="test", aliases=["production"])
-    net = _network((4, 8, 8))
+    net = _network(reads)
     tensors = {k: v.numpy() for k, v in net.state_dict_for_artifact().items()}
     store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors),
-                   gpl_spec((4, 8, 8), 6, GPLConfig(**SMALL_NET)), actor="test", aliases=["production"])
+                   gpl_spec(reads, 6, GPLConfig(**SMALL_NET)), actor="test", aliases=["production"])
     scenario = Scenario("foraging", 5, (("collect_food",) * 5,), {"max_steps": 15})
     results = evaluate(store, scenario, methods=["gpl"], episodes=3, seeds=[0, 1], batch=2)
     assert [r.method for r in results] == ["gpl"] * 6
     assert all(1 <= r.steps <= 15 for r in results)
+    if len(reads) == 1:  # coordinates of 4 foods do not fit a field of 3
+        fewer = Scenario("foraging", 5, (("collect_food",) * 5,), {"max_steps": 15, "food_count": 3})
+        with pytest.raises(ValueError, match=r"reads 15 coordinates.*3 foods"):
+            evaluate(store, fewer, methods=["gpl"], episodes=1, seeds=[0], batch=1)
+        bad = gpl_spec(reads, 5, GPLConfig(**SMALL_NET))  # only the outputs are checked: still
+        with pytest.raises(InvalidInputError, match="outputs 5"):
+            store.register("foraging", "gpl", "collect_food", encode_safetensors(tensors), bad,
+                           actor="test")
     store.close()
 
 
@@ -244,10 +410,11 @@ def test_a_plan_trains_gpl_beside_its_task_policy_and_skips_it_when_rerun(tmp_pa
     raw = {"name": "gpl-tiny", "env": "foraging", "env_options": {"max_steps": 10},
            "ppo": {"rollout_steps": 100, "buffer_size": 200, "update_epochs": 1},
            "task": {"episodes": 4, "env_options": {"n_agents": 1}},
-           "gpl": {"episodes": 4, "gpl": {**{k: list(v) if isinstance(v, tuple) else v
-                                            for k, v in SMALL_NET.items()}, "parallel_envs": 2}}}
+           "gpl": {"gpl": {**{k: list(v) if isinstance(v, tuple) else v for k, v in SMALL_NET.items()},
+                           "parallel_envs": 2, "env_steps": 40}}}  # a budget in env steps alone
     plan = parse_plan(raw)
     assert [j.id for j in plan.jobs] == ["task/collect_food/seed0", "gpl/collect_food/seed0"]
+    assert plan.job("gpl/collect_food/seed0").episodes == 0
     url, root = f"sqlite:///{tmp_path}/p.sqlite", f"{tmp_path}/art"
     store = PolicyStore.open(url, root, check_schema=False)
     store.upgrade()
@@ -262,11 +429,14 @@ def test_a_plan_trains_gpl_beside_its_task_policy_and_skips_it_when_rerun(tmp_pa
     version = store.get_version(first.trained["gpl/collect_food/seed0"])
     assert version.trained_against == (first.trained["task/collect_food/seed0"],)
     cost = version.metadata["training_cost"]
-    assert cost["episodes"] == 4 and cost["env_steps"] > 0 and cost["wall_time_s"] > 0
+    assert cost["episodes"] == 4 and 40 <= cost["env_steps"] < 42 and cost["wall_time_s"] > 0
+    assert version.metadata["budget"] == {"episodes": 0, "env_steps": 40}
     assert version.metadata["curves"]["episode_return"]
     store.close()
     with pytest.raises(ValueError, match="unknown gpl setting"):
         parse_plan(raw | {"gpl": {"episodes": 4, "gpl": {"nonsense": 1}}})
+    with pytest.raises(ValueError, match=r"\[gpl\]\.episodes must be a positive integer"):
+        parse_plan(raw | {"gpl": {"gpl": {"parallel_envs": 2}}})  # no budget at all
 
 
 def test_the_paper_evaluation_plays_gpl_where_every_training_seed_has_one(tmp_path: Path) -> None:

@@ -296,6 +296,13 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         self._require_started()
         return self._history[-1][self._agent_index(agent)].copy()
 
+    def coordinate_observation(self, agent: str) -> np.ndarray:
+        """``agent``'s coordinates, (3 + 3 · food_count,): its own (row, col, level), then each
+        food's (row, col, level) in row-major order of the food left, (-1, -1, 0) for each eaten
+        one. The raw numbers GPL's authors give their type inference (``coordinate_views``)."""
+        self._require_started()
+        return coordinate_views(self._lbf, self.food_count)[self._agent_index(agent)]
+
     def interaction_observation(self, focal: str, other: str) -> np.ndarray:
         """``focal``'s view with only ``other`` in the others layer and as obstacle, (4, F, F)."""
         self._require_started()
@@ -489,6 +496,21 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
     def _require_started(self) -> None:
         if not self._started:
             raise RuntimeError("call reset() first")
+
+
+def coordinate_views(lbf: Any, food_count: int) -> np.ndarray:
+    """(players, 3 + 3 · food_count) float32: each lbforaging player's (row, col, level), then
+    every food's (row, col, level) in row-major order, padded with (-1, -1, 0) for food eaten."""
+    rows, cols = np.nonzero(lbf.field)
+    food = np.full((food_count, 3), (-1.0, -1.0, 0.0), dtype=np.float32)
+    n = min(len(rows), food_count)
+    food[:n, 0], food[:n, 1], food[:n, 2] = rows[:n], cols[:n], lbf.field[rows[:n], cols[:n]]
+    out = np.empty((len(lbf.players), 3 + 3 * food_count), dtype=np.float32)
+    out[:, 3:] = food.reshape(-1)
+    for i, player in enumerate(lbf.players):
+        out[i, 0], out[i, 1] = player.position
+        out[i, 2] = player.level
+    return out
 
 
 def _no_flat_observation() -> tuple[()]:
