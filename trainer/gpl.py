@@ -844,10 +844,20 @@ BASELINES = ("random", "task")
 def open_returns(network: GPLNetwork | None, task_policy: FastNetwork, config: GPLConfig, *,
                  env_options: dict[str, Any], episodes: int, seed: int, baseline: str = "random",
                  agents: int | None = None) -> list[float]:
-    """The learner's returns over ``episodes`` open episodes played side by side, teams coming and
-    going as ``config`` trains (with ``agents``: a fixed team of that many, nobody entering or
-    leaving). GPL acts greedily; with ``network=None`` the ``baseline`` acts: uniformly random
-    actions, or the teammates' task policy (sampled). The return is ``config``'s reward."""
+    """The learner's returns (``config``'s reward) over ``episodes`` open episodes: the first part
+    of :func:`open_episodes`."""
+    return open_episodes(network, task_policy, config, env_options=env_options, episodes=episodes,
+                         seed=seed, baseline=baseline, agents=agents)[0]
+
+
+def open_episodes(network: GPLNetwork | None, task_policy: FastNetwork, config: GPLConfig, *,
+                  env_options: dict[str, Any], episodes: int, seed: int, baseline: str = "random",
+                  agents: int | None = None) -> tuple[list[float], list[float]]:
+    """The learner's returns (``config``'s reward) and the team's food, per episode, over
+    ``episodes`` open episodes played side by side, teams coming and going as ``config`` trains
+    (with ``agents``: a fixed team of that many, nobody entering or leaving). GPL acts greedily;
+    with ``network=None`` the ``baseline`` acts: uniformly random actions, or the teammates' task
+    policy (sampled)."""
     if baseline not in BASELINES:
         raise ValueError(f"baseline must be one of {list(BASELINES)}, got {baseline!r}")
     if agents is not None:
@@ -864,7 +874,7 @@ def open_returns(network: GPLNetwork | None, task_policy: FastNetwork, config: G
         inputs[e] = w.inputs(views[e])
     gpl = GPLActor(network, episodes, config.max_agents) if network is not None else None
     actions_count = task_policy.spec.networks["policy"].output
-    totals = np.zeros(episodes)
+    totals, team_food = np.zeros(episodes), np.zeros(episodes)
     live = np.ones(episodes, dtype=bool)
     while live.any():
         rows = [int(e) for e in np.flatnonzero(live)]
@@ -878,6 +888,7 @@ def open_returns(network: GPLNetwork | None, task_policy: FastNetwork, config: G
             w = worlds[e]
             food, full, terminated, truncated = w.step(actions[i])
             totals[e] += w.reward(config, food, full)
+            team_food[e] += food.sum()
             if terminated or truncated:
                 live[e] = False
                 continue
@@ -886,7 +897,7 @@ def open_returns(network: GPLNetwork | None, task_policy: FastNetwork, config: G
                 gpl.state = _zero_rows_slots(gpl.state, e, entered)
             views[e], masks[e] = w.observe(), w.present
             inputs[e] = w.inputs(views[e])
-    return [float(v) for v in totals]
+    return [float(v) for v in totals], [float(v) for v in team_food]
 
 
 class GPLActor:

@@ -1,0 +1,131 @@
+"""Does GPL learn? Its training seeds against a random learner and the task policy, by team size.
+
+For every training seed *s* whose GPL version the store holds at alias ``seed-<s>``
+(``trainer.evaluate.alias_training_seeds``), with seed *s*'s collect_food task policy as the
+teammates (what it trained beside):
+
+- **the learning curve**: the greedy return the run recorded every ``eval_every`` env steps
+  (``curves.greedy``), beside its training return and ε;
+- **fixed teams of 1–5 agents** (nobody entering or leaving) on the paper's foraging (8×8, 400
+  steps): the mean over ``--episodes`` episodes of the learner's own reward (what it trained on,
+  less its step penalty) and of the team's food, for GPL acting greedily, a uniformly random
+  learner and the task policy acting for the learner (sampled), on the same episode seeds;
+- **open teams** as in training (2–5 present, turned over by timers);
+- **per team size, Welch t-tests over the training seeds** of GPL's per-seed means against the
+  random learner's and the task policy's (``trainer.stats.welch``).
+
+Writes a JSON figures file; ``docs/reports/2026-12-21-gpl.md`` is its reading.
+
+Run: ``python -m experiments.gpl_report --database-url URL --artifact-root DIR --episodes 48
+--out docs/figures/gpl-learning.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policy_store.errors import StoreError
+from policy_store.networks import parse_spec
+from policy_store.store import PolicyStore
+from trainer.evaluate import SEED_ALIAS
+from trainer.fast import FastNetwork
+from trainer.gpl import GPLConfig, load_network, open_episodes
+from trainer.stats import mean_ci, welch
+
+LEARNERS = ("gpl", "random", "task")
+TEAM_SIZES = (1, 2, 3, 4, 5)
+EVAL_SEED = 20_261_221
+"""The episodes' seed: every learner and training seed plays the same fields."""
+
+
+def _seeds(store: PolicyStore) -> list[int]:
+    found = []
+    for s in range(100):
+        try:
+            store.resolve("foraging/gpl/collect_food", SEED_ALIAS.format(s))
+        except StoreError:  # a seed without a GPL version is simply absent
+            continue
+        found.append(s)
+    return found
+
+
+def _play(network: Any, task: FastNetwork, config: GPLConfig, learner: str, episodes: int,
+          agents: int | None) -> dict[str, float]:
+    """Mean learner's reward and team food over the episodes (same seeds for every learner)."""
+    kwargs: dict[str, Any] = {"env_options": {}, "episodes": episodes, "seed": EVAL_SEED, "agents": agents}
+    net = network if learner == "gpl" else None
+    baseline = "task" if learner == "task" else "random"
+    own, team = open_episodes(net, task, config, baseline=baseline, **kwargs)
+    return {"own": float(np.mean(own)), "team": float(np.mean(team))}
+
+
+def measure(store: PolicyStore, episodes: int) -> dict[str, Any]:
+    seeds = _seeds(store)
+    if len(seeds) < 2:
+        raise SystemExit(f"GPL versions for {len(seeds)} training seed(s): the tests need two or more")
+    per_seed: dict[int, dict[str, Any]] = {}
+    for s in seeds:
+        t0 = time.perf_counter()
+        gpl = store.load(f"foraging/gpl/collect_food:{SEED_ALIAS.format(s)}")
+        task_loaded = store.load(f"foraging/task/collect_food:{SEED_ALIAS.format(s)}")
+        task = FastNetwork(parse_spec(task_loaded.version.spec), task_loaded.tensors)
+        network = load_network(gpl.version.spec, gpl.tensors)
+        meta = gpl.version.metadata
+        config = GPLConfig.from_dict(meta["hyperparameters"])
+        row: dict[str, Any] = {"version": str(gpl.version.ref), "teammates": str(task_loaded.version.ref),
+                               "training_cost": meta.get("training_cost"),
+                               "greedy_curve": meta.get("curves", {}).get("greedy"),
+                               "summary": meta.get("summary"), "fixed": {}, "open": {}}
+        for n in TEAM_SIZES:
+            row["fixed"][str(n)] = {learner: _play(network, task, config, learner, episodes, n)
+                                    for learner in LEARNERS}
+        row["open"] = {learner: _play(network, task, config, learner, episodes, None) for learner in LEARNERS}
+        row["eval_wall_s"] = round(time.perf_counter() - t0, 1)
+        per_seed[s] = row
+        print(f"seed {s}: 5 agents {row['fixed']['5']}, {row['eval_wall_s']} s", flush=True)
+    tests: dict[str, Any] = {}
+    for team in [*map(str, TEAM_SIZES), "open"]:
+        def values(learner: str, metric: str, team: str = team) -> list[float]:
+            return [(per_seed[s]["open"] if team == "open" else per_seed[s]["fixed"][team])[learner][metric]
+                    for s in seeds]
+
+        tests[team] = {metric: {
+            "means": {learner: mean_ci(values(learner, metric)).to_dict() for learner in LEARNERS},
+            "gpl_vs_random": welch(values("gpl", metric), values("random", metric)).to_dict(),
+            "gpl_vs_task": welch(values("gpl", metric), values("task", metric)).to_dict(),
+        } for metric in ("own", "team")}
+    return {"seeds": seeds, "episodes_per_learner": episodes, "episode_seed": EVAL_SEED,
+            "per_seed": {str(s): r for s, r in per_seed.items()}, "tests": tests}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--database-url", required=True)
+    parser.add_argument("--artifact-root", required=True)
+    parser.add_argument("--episodes", type=int, default=48)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    store = PolicyStore.open(args.database_url, args.artifact_root)
+    try:
+        figures = measure(store, args.episodes)
+    finally:
+        store.close()
+    figures["command"] = ("python -m experiments.gpl_report --database-url URL --artifact-root DIR "
+                          f"--episodes {args.episodes} --out {args.out}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(figures, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
