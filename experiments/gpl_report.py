@@ -65,12 +65,22 @@ def _play(network: Any, task: FastNetwork, config: GPLConfig, learner: str, epis
     return {"own": float(np.mean(own)), "team": float(np.mean(team))}
 
 
-def measure(store: PolicyStore, episodes: int) -> dict[str, Any]:
+def measure(store: PolicyStore, episodes: int, reuse: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The figures of every seed with a GPL version; ``reuse``: an earlier figures file whose
+    per-seed rows are kept for the same versions measured the same way (only new seeds are played)."""
     seeds = _seeds(store)
     if len(seeds) < 2:
         raise SystemExit(f"GPL versions for {len(seeds)} training seed(s): the tests need two or more")
     per_seed: dict[int, dict[str, Any]] = {}
+    kept = {}
+    if reuse and reuse.get("episodes_per_learner") == episodes and reuse.get("episode_seed") == EVAL_SEED:
+        kept = reuse.get("per_seed", {})
     for s in seeds:
+        ref = str(store.resolve("foraging/gpl/collect_food", SEED_ALIAS.format(s)).ref)
+        if kept.get(str(s), {}).get("version") == ref:
+            per_seed[s] = kept[str(s)]
+            print(f"seed {s}: kept from the earlier figures", flush=True)
+            continue
         t0 = time.perf_counter()
         gpl = store.load(f"foraging/gpl/collect_food:{SEED_ALIAS.format(s)}")
         task_loaded = store.load(f"foraging/task/collect_food:{SEED_ALIAS.format(s)}")
@@ -110,13 +120,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--artifact-root", required=True)
     parser.add_argument("--episodes", type=int, default=48)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--reuse", action="store_true",
+                        help="Keep --out's rows of seeds whose versions it already measured.")
     args = parser.parse_args(argv)
+    reuse = json.loads(args.out.read_text()) if args.reuse and args.out.exists() else None
     import torch
 
     torch.set_num_threads(1)
     store = PolicyStore.open(args.database_url, args.artifact_root)
     try:
-        figures = measure(store, args.episodes)
+        figures = measure(store, args.episodes, reuse)
     finally:
         store.close()
     figures["command"] = ("python -m experiments.gpl_report --database-url URL --artifact-root DIR "
