@@ -56,13 +56,25 @@ def _seeds(store: PolicyStore) -> list[int]:
 
 
 def _play(network: Any, task: FastNetwork, config: GPLConfig, learner: str, episodes: int,
-          agents: int | None) -> dict[str, float]:
-    """Mean learner's reward and team food over the episodes (same seeds for every learner)."""
+          agents: int | None, joint: FastNetwork | None = None) -> dict[str, Any]:
+    """Mean learner's reward and team food over the episodes (same seeds for every learner), and
+    the team's food per episode."""
     kwargs: dict[str, Any] = {"env_options": {}, "episodes": episodes, "seed": EVAL_SEED, "agents": agents}
     net = network if learner == "gpl" else None
     baseline = "task" if learner == "task" else "random"
-    own, team = open_episodes(net, task, config, baseline=baseline, **kwargs)
-    return {"own": float(np.mean(own)), "team": float(np.mean(team))}
+    own, team = open_episodes(net, task, config, baseline=baseline,
+                              learner_policy=joint if learner == "joint" else None, **kwargs)
+    return {"own": float(np.mean(own)), "team": float(np.mean(team)), "team_per_episode": team}
+
+
+def _joint_learner(store: PolicyStore, seed: int, agents: int) -> FastNetwork | None:
+    """The seed's joint learner for ``agents`` collect_food agents, if the store has one."""
+    name = "foraging/joint/" + "+".join(["collect_food"] * agents)
+    try:
+        loaded = store.load(f"{name}:{SEED_ALIAS.format(seed)}")
+    except StoreError:
+        return None
+    return FastNetwork(parse_spec(loaded.version.spec), loaded.tensors)
 
 
 def measure(store: PolicyStore, episodes: int, reuse: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -95,6 +107,12 @@ def measure(store: PolicyStore, episodes: int, reuse: dict[str, Any] | None = No
         for n in TEAM_SIZES:
             row["fixed"][str(n)] = {learner: _play(network, task, config, learner, episodes, n)
                                     for learner in LEARNERS}
+        joint = _joint_learner(store, s, 5)  # Fig. 10's scenario: GPL against the joint learner
+        if joint is not None:
+            five = row["fixed"]["5"]
+            five["joint"] = _play(network, task, config, "joint", episodes, 5, joint)
+            row["gpl_vs_joint_5_agents_over_episodes"] = welch(five["gpl"]["team_per_episode"],
+                                                               five["joint"]["team_per_episode"]).to_dict()
         row["open"] = {learner: _play(network, task, config, learner, episodes, None) for learner in LEARNERS}
         row["eval_wall_s"] = round(time.perf_counter() - t0, 1)
         per_seed[s] = row
@@ -114,15 +132,64 @@ def measure(store: PolicyStore, episodes: int, reuse: dict[str, Any] | None = No
             "per_seed": {str(s): r for s, r in per_seed.items()}, "tests": tests}
 
 
+def render(figures: dict[str, Any]) -> str:
+    """Markdown tables of a figures file: the greedy curves, and GPL against both baselines by team
+    size (means over training seeds ± their 95% interval, Welch p over the seeds)."""
+    seeds = figures["seeds"]
+    lines = ["| env steps | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+             "|---|" + "---|" * len(seeds)]
+    empty: dict[str, list[float]] = {"env_steps": [], "return": []}
+    curves = {s: figures["per_seed"][str(s)]["greedy_curve"] or empty for s in seeds}
+    steps = sorted({int(x) for c in curves.values() for x in c["env_steps"]})
+    for x in steps[::2] + steps[-1:] * (len(steps) % 2 == 0):
+        row = []
+        for s in seeds:
+            c = dict(zip((int(v) for v in curves[s]["env_steps"]), curves[s]["return"], strict=True))
+            row.append(f"{c[x]:.2f}" if x in c else "–")
+        lines.append(f"| {x:,} | " + " | ".join(row) + " |")
+    lines += ["", "| agents | metric | GPL | random learner | task policy | GPL − random (p) "
+              "| GPL − task (p) |", "|---|---|---|---|---|---|---|"]
+    for team, by_metric in figures["tests"].items():
+        for metric, t in by_metric.items():
+            m = t["means"]
+
+            def cell(learner: str, m: dict[str, Any] = m) -> str:
+                return f"{m[learner]['mean']:.2f} ± {m[learner]['ci95']:.2f}"
+
+            def test(key: str, t: dict[str, Any] = t) -> str:
+                return f"{t[key]['diff']:+.2f} ({t[key]['p']:.2g})"
+
+            label = "learner's reward" if metric == "own" else "team's food"
+            lines.append(f"| {team} | {label} | {cell('gpl')} | {cell('random')} | {cell('task')} | "
+                         f"{test('gpl_vs_random')} | {test('gpl_vs_task')} |")
+    joint = [(s, figures["per_seed"][str(s)]) for s in seeds
+             if "gpl_vs_joint_5_agents_over_episodes" in figures["per_seed"][str(s)]]
+    if joint:
+        lines += ["", "| training seed | GPL, team's food | joint learner, team's food | GPL − joint (p, "
+                  "over episodes) |", "|---|---|---|---|"]
+        for s, row in joint:
+            five, t = row["fixed"]["5"], row["gpl_vs_joint_5_agents_over_episodes"]
+            lines.append(f"| {s} | {five['gpl']['team']:.2f} | {five['joint']['team']:.2f} | "
+                         f"{t['diff']:+.2f} ({t['p']:.2g}) |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--database-url", required=True)
-    parser.add_argument("--artifact-root", required=True)
+    parser.add_argument("--database-url")
+    parser.add_argument("--artifact-root")
     parser.add_argument("--episodes", type=int, default=48)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--render", action="store_true",
+                        help="Only print --out's figures as Markdown tables.")
     parser.add_argument("--reuse", action="store_true",
                         help="Keep --out's rows of seeds whose versions it already measured.")
     args = parser.parse_args(argv)
+    if args.render:
+        print(render(json.loads(args.out.read_text())), end="")
+        return 0
+    if not args.database_url or not args.artifact_root:
+        parser.error("measuring needs --database-url and --artifact-root")
     reuse = json.loads(args.out.read_text()) if args.reuse and args.out.exists() else None
     import torch
 

@@ -852,12 +852,14 @@ def open_returns(network: GPLNetwork | None, task_policy: FastNetwork, config: G
 
 def open_episodes(network: GPLNetwork | None, task_policy: FastNetwork, config: GPLConfig, *,
                   env_options: dict[str, Any], episodes: int, seed: int, baseline: str = "random",
-                  agents: int | None = None) -> tuple[list[float], list[float]]:
+                  agents: int | None = None, learner_policy: FastNetwork | None = None
+                  ) -> tuple[list[float], list[float]]:
     """The learner's returns (``config``'s reward) and the team's food, per episode, over
     ``episodes`` open episodes played side by side, teams coming and going as ``config`` trains
     (with ``agents``: a fixed team of that many, nobody entering or leaving). GPL acts greedily;
     with ``network=None`` the ``baseline`` acts: uniformly random actions, or the teammates' task
-    policy (sampled)."""
+    policy (sampled); or ``learner_policy`` (e.g. the joint learner) acts, sampled, from the
+    learner's task view."""
     if baseline not in BASELINES:
         raise ValueError(f"baseline must be one of {list(BASELINES)}, got {baseline!r}")
     if agents is not None:
@@ -879,9 +881,12 @@ def open_episodes(network: GPLNetwork | None, task_policy: FastNetwork, config: 
     while live.any():
         rows = [int(e) for e in np.flatnonzero(live)]
         actions = teammate_actions(task_policy, views[rows], masks[rows], team_rng,
-                                   learner=gpl is None and baseline == "task")
+                                   learner=gpl is None and learner_policy is None and baseline == "task")
         if gpl is not None:
             actions[:, LEARNER] = gpl.act(rows, inputs[rows], masks[rows])
+        elif learner_policy is not None:
+            own = sample_actions(learner_policy.forward_many("policy", views[rows, LEARNER]), team_rng)
+            actions[:, LEARNER] = own
         elif baseline == "random":
             actions[:, LEARNER] = rng.integers(actions_count, size=len(rows))
         for i, e in enumerate(rows):

@@ -25,6 +25,7 @@ from trainer.gpl import (
     joint_q,
     load_network,
     marginal_q,
+    open_episodes,
     open_returns,
     teammate_actions,
     train_gpl,
@@ -293,6 +294,16 @@ def test_open_returns_plays_fixed_teams_and_both_baselines() -> None:
     assert sum(team) > sum(mine)  # in open teams the others load food too
     gpl = open_returns(_network(), mate, config, env_options=TINY, episodes=4, seed=1, agents=3)
     assert len(gpl) == 4
+    # Another policy for the learner (the joint learner's place): one that always stands still,
+    # alone, never loads, so each episode runs all 25 steps and pays only the step penalty.
+    tensors = {k: np.array(v) for k, v in init_tensors(mate.spec, 0).items()}
+    tensors["policy.output.weight"][:] = 0.0
+    tensors["policy.output.bias"][:] = [30.0, 0, 0, 0, 0, 0]
+    still = FastNetwork(mate.spec, tensors)
+    own, food = open_episodes(None, mate, config, env_options=TINY, episodes=5, seed=1, agents=1,
+                              learner_policy=still)
+    penalty = OpenForaging(1, TINY, np.random.default_rng(0)).step_penalty
+    assert own == pytest.approx([-25 * penalty] * 5) and food == [0.0] * 5
     with pytest.raises(ValueError, match="baseline"):
         open_returns(None, mate, config, env_options=TINY, episodes=2, seed=1, baseline="oracle")
 
