@@ -136,7 +136,17 @@ def render(figures: dict[str, Any]) -> str:
     """Markdown tables of a figures file: the greedy curves, and GPL against both baselines by team
     size (means over training seeds ± their 95% interval, Welch p over the seeds)."""
     seeds = figures["seeds"]
-    lines = ["| env steps | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+    lines = ["| training seed | version | env steps | episodes | updates | wall time (CPU-h) | training "
+             "return, last 100 episodes | fields cleared, last 100 |", "|---|---|---|---|---|---|---|---|"]
+    for s in seeds:
+        row = figures["per_seed"][str(s)]
+        cost, summary = row["training_cost"] or {}, row["summary"] or {}
+        lines.append(f"| {s} | `{row['version']}` | {cost.get('env_steps', 0):,} | "
+                     f"{cost.get('episodes', 0):,} | {cost.get('updates', 0):,} | "
+                     f"{cost.get('wall_time_s', 0) / 3600:.2f} | "
+                     f"{summary.get('final_mean_return', float('nan')):.2f} | "
+                     f"{summary.get('final_completion_rate', float('nan')):.2f} |")
+    lines += ["", "| env steps | " + " | ".join(f"seed {s}" for s in seeds) + " |",
              "|---|" + "---|" * len(seeds)]
     empty: dict[str, list[float]] = {"env_steps": [], "return": []}
     curves = {s: figures["per_seed"][str(s)]["greedy_curve"] or empty for s in seeds}
