@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import json
 import statistics
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from benchmarks.common import write_result
+from benchmarks.common import time_each, write_result
 
 TEAM_SIZES = (1, 2, 3, 4, 5)
 TRAIN_STEPS = 8_000
@@ -56,13 +55,7 @@ def _config(agents: int, **extra: Any) -> Any:
 
 
 def _median_ms(fn: Any, repeat: int = PARTS_REPEAT) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return round(statistics.median(times) * 1e3, 3)
+    return round(statistics.median(time_each(fn, repeat, warmup=1)) * 1e3, 3)
 
 
 def _parts(agents: int, task: Any) -> dict[str, float]:
