@@ -256,7 +256,7 @@ def _print_status(plan: Any, url: str, artifact_root: str | None, only: list[str
         if "batch" in row:
             seeds = ",".join(str(s) for s in row["batch"]["seeds"])
             detail = f"batch {row['batch']['number']} (seeds {seeds} together) {detail}".rstrip()
-        typer.echo(f"{row['job']:<44} {row['episodes']:>6} episodes  {row['state']:<12} {detail}")
+        typer.echo(f"{row['job']:<44} {_budget(plan.job(row['job'])):>17}  {row['state']:<12} {detail}")
     counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "to run", "blocked", "not selected")}
     typer.echo(", ".join(f"{n} {s}" for s, n in counts.items() if n))
 
