@@ -309,10 +309,11 @@ def _run_lockstep(scenario: Scenario, combo: tuple[str, ...], method: str, seed:
         network = policies.gpl(combo[0])
         gpl = GPLActor(network, len(worlds), scenario.n_agents)
         coordinates = len(network.spec.input_shape) == 1  # a 1-D input reads coordinates
-        if coordinates and network.spec.input_size != 3 + 3 * int(worlds[0].env.food_count):
+        env = worlds[0].env
+        if coordinates and network.spec.input_size != env.coordinate_size:
             raise ValueError(f"the GPL network reads {network.spec.input_size} coordinates, the "
-                             f"scenario's foraging has {worlds[0].env.food_count} foods "
-                             f"({3 + 3 * int(worlds[0].env.food_count)} coordinates)")
+                             f"scenario's foraging has {env.food_count} foods "
+                             f"({env.coordinate_size} coordinates)")
     row = {id(w): k for k, w in enumerate(worlds)}
     while any(w.running for w in worlds):
         live = [w for w in worlds if w.running]

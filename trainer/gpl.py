@@ -417,7 +417,7 @@ class OpenForaging:
         self.view_shape = tuple(self.env.spec().observation_shapes["task"])
         self.observation = observation
         self.input_shape = (self.view_shape if observation == "grid"
-                            else (3 + 3 * int(self.env.food_count),))
+                            else (self.env.coordinate_size,))
         """What the GPL network reads of each slot (:meth:`inputs`)."""
         self.max_steps = self.env.max_steps
         self.step_penalty = self.env.step_penalty

@@ -296,6 +296,11 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         self._require_started()
         return self._history[-1][self._agent_index(agent)].copy()
 
+    @property
+    def coordinate_size(self) -> int:
+        """Length of :meth:`coordinate_observation`: 3 + 3 · food_count."""
+        return 3 + 3 * int(self.food_count)
+
     def coordinate_observation(self, agent: str) -> np.ndarray:
         """``agent``'s coordinates, (3 + 3 · food_count,): its own (row, col, level), then each
         food's (row, col, level) in row-major order of the food left, (-1, -1, 0) for each eaten
