@@ -5,6 +5,8 @@ them all."""
 from __future__ import annotations
 
 import asyncio
+import itertools
+import json
 import os
 import re
 import signal
@@ -183,29 +185,44 @@ def test_two_workers_answer_follow_a_move_restart_and_drain(
             if len(clients) == 2:
                 break
         assert sorted(clients) == ["1", "2"]
+        # Each worker's thread posts the long batch again and again until the signal, so a worker
+        # that finishes before the other is seen busy is soon busy again (the kernel picks which
+        # worker a probe's fresh connection reaches, so seeing both can take a while). A worker
+        # counts as busy only when a probe sees it in flight during the batch its thread is in now.
+        body = json.dumps({"requests": [_step(seed=i, sample=True) for i in range(3000)]}).encode()
+        stop = threading.Event()
         results: dict[str, Any] = {}
-        batch = {"requests": [_step(seed=i, sample=True) for i in range(3000)]}
+        posting: dict[str, int] = {}  # worker -> the number of the batch in flight from its thread
 
-        def long_batch(name: str) -> None:
+        def long_batches(name: str) -> None:
             try:
-                reply = clients[name].post("/v1/act/batch", json=batch)
-                results[name] = (reply.status_code, len(reply.json()["responses"]),
-                                 reply.headers["x-coexist-worker"], time.monotonic())
+                for number in itertools.count():
+                    posting[name] = number
+                    reply = clients[name].post("/v1/act/batch", content=body,
+                                               headers={"content-type": "application/json"})
+                    posting.pop(name)
+                    results[name] = (reply, time.monotonic())
+                    if stop.is_set():
+                        return
             except Exception as exc:
+                posting.pop(name, None)
                 results[name] = exc
 
-        threads = [threading.Thread(target=long_batch, args=(name,)) for name in clients]
+        threads = [threading.Thread(target=long_batches, args=(name,)) for name in clients]
         for thread in threads:
             thread.start()
-        busy: set[int] = set()
-        deadline = time.monotonic() + 30
-        while busy != {1, 2}:
-            assert time.monotonic() < deadline and any(t.is_alive() for t in threads), (
-                f"the batches were never in flight on both workers together: {busy}")
+        seen: dict[str, int] = {}  # worker -> the batch number a probe saw it busy with
+        deadline = time.monotonic() + 60
+        while not all(posting.get(name, -1) == seen.get(name) for name in clients):
+            assert time.monotonic() < deadline and all(t.is_alive() for t in threads), (
+                f"the batches were never in flight on both workers together: {seen}, {results}")
+            before = dict(posting)
             worker, _pid, text = _worker_info(base)
-            if _in_flight(text) >= 1:
-                busy.add(worker)
+            name = str(worker)
+            if _in_flight(text) >= 1 and name in before and posting.get(name) == before[name]:
+                seen[name] = before[name]
         signalled = time.monotonic()
+        stop.set()
         proc.send_signal(signal.SIGTERM)
         for thread in threads:
             thread.join(timeout=60)
@@ -214,8 +231,9 @@ def test_two_workers_answer_follow_a_move_restart_and_drain(
             client.close()
     for name in ("1", "2"):
         assert isinstance(results[name], tuple), results[name]
-        status, count, answered_by, done = results[name]
-        assert (status, count, answered_by) == (200, 3000, name)
+        reply, done = results[name]
+        assert (reply.status_code, len(reply.json()["responses"]),
+                reply.headers["x-coexist-worker"]) == (200, 3000, name)
         assert done > signalled  # it really was in flight when the signal came
     assert proc.wait(timeout=60) == 0
     out.thread.join(timeout=10)
