@@ -46,6 +46,14 @@ MAX_AGENTS = 5
 
 RENDER_MODES = ("rgb_array", "ansi")
 
+FOOD_LEVELS = ("fixed", "team")
+"""How a food's level is drawn: ``fixed``, lbforaging 2.0.0's, in ``min_food_level`` …
+``max_food_level`` whatever the agents' levels; ``team``, the rule of the paper's own lbforaging
+fork (DavidRother/lb-foraging, ``spawn_food(max_level=sum(player_levels[:3]))`` with numpy's
+exclusive upper bound), in ``min_food_level`` … min(``max_food_level``, S − 1), S the summed
+level of the three lowest-level agents, so a lone agent can load every food and a pair of level-2
+agents meets food only both together can load."""
+
 LAYERS = ("own_level", "food_levels", "others_levels", "free_cells")
 
 _AGENT_COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14))
@@ -82,6 +90,7 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         min_player_level: int = 1,
         max_player_level: int = 2,
         force_coop: bool = False,
+        food_levels: str = "fixed",
         step_penalty: float = 0.0025,
         load_penalty: float = 0.0,
         normalize_reward: bool = False,
@@ -100,6 +109,9 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         check_int_option("min_player_level", min_player_level, 1, 99)
         check_int_option("max_player_level", max_player_level, min_player_level, 99)
         check_int_option("cell_pixels", cell_pixels, 8, 256)
+        if food_levels not in FOOD_LEVELS:
+            raise ValueError(f"option 'food_levels' must be one of {', '.join(FOOD_LEVELS)}, "
+                             f"got {food_levels!r}")
         _check_nonneg("step_penalty", step_penalty)
         _check_nonneg("load_penalty", load_penalty)
         for name, flag in (
@@ -148,6 +160,7 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         self.min_food_level, self.max_food_level = min_food_level, max_food_level
         self.min_player_level, self.max_player_level = min_player_level, max_player_level
         self.force_coop = force_coop
+        self.food_levels = food_levels
         self.step_penalty = float(step_penalty)
         self.load_penalty = float(load_penalty)
         self.normalize_reward = normalize_reward
@@ -190,6 +203,7 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
             "min_player_level": self.min_player_level,
             "max_player_level": self.max_player_level,
             "force_coop": self.force_coop,
+            "food_levels": self.food_levels,
             "step_penalty": self.step_penalty,
             "load_penalty": self.load_penalty,
             "normalize_reward": self.normalize_reward,
@@ -227,6 +241,8 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
                 _check_goal(g)
         # lbforaging seeds its np_random only when given a seed; unseeded resets continue it.
         self._lbf.reset(seed=seed)
+        if self.food_levels == "team":
+            self._level_food_for_team()
         n = len(self.possible_agents)
         self._food_total = int(self._lbf.field.sum())
         self._food_collected = [0.0] * n
@@ -238,6 +254,16 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         self._history = [obs] * GI_HISTORY
         infos = self._infos([0.0] * n, [0.0] * n, remaining=self._food_total)
         return dict(zip(self.agents, obs, strict=True)), infos
+
+    def _level_food_for_team(self) -> None:
+        """Redraw each spawned food's level by the ``team`` rule (``FOOD_LEVELS``), from
+        lbforaging's own RNG so a seeded reset stays reproducible; positions are lbforaging's."""
+        lbf = self._lbf
+        lowest = sorted(int(p.level) for p in lbf.players)[:3]
+        top = max(self.min_food_level, min(self.max_food_level, sum(lowest) - 1))
+        rows, cols = np.nonzero(lbf.field)
+        lbf.field[rows, cols] = lbf.np_random.integers(self.min_food_level, top + 1, size=len(rows))
+        lbf._food_spawned = lbf.field.sum()  # lbforaging normalises its rewards by it
 
     def step(
         self, actions: dict[str, Any]

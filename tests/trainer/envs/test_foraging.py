@@ -83,6 +83,47 @@ def test_a_single_low_level_agent_cannot_load_heavy_food() -> None:
     assert env.lbf.field[3, 3] == 3
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_team_food_levels_follow_the_three_lowest_agents(n: int) -> None:
+    """``food_levels="team"``: every food's level is in 1 … min(3, S − 1), S the three lowest
+    agents' summed level, so the team can always load it; across seeds every allowed level
+    occurs, and the fixed rule (lbforaging's) leaves food no lone agent can load."""
+    env = envs.make("foraging", n_agents=n, food_levels="team")
+    seen: dict[int, set[int]] = {}
+    for seed in range(200):
+        env.reset(seed=seed)
+        lbf = env._lbf
+        lowest = sorted(int(p.level) for p in lbf.players)[:3]
+        top = max(1, min(3, sum(lowest) - 1))
+        levels = lbf.field[lbf.field > 0]
+        assert len(levels) == 4 and levels.max() <= top
+        seen.setdefault(top, set()).update(int(v) for v in levels)
+        # The reward's food total is the re-levelled field's: loading undoes lbforaging's share.
+        assert env._food_total == int(lbf.field.sum()) == lbf._food_spawned
+    assert all(levels == set(range(1, top + 1)) for top, levels in seen.items()), seen
+    if n == 1:
+        assert seen.keys() == {1}
+        fixed = envs.make("foraging", n_agents=1)
+        beyond = 0
+        for seed in range(200):
+            fixed.reset(seed=seed)
+            beyond += int(fixed._lbf.field.max() > fixed._lbf.players[0].level)
+        assert beyond > 100  # alone, most fixed-rule fields hold food the agent cannot load
+
+
+def test_team_food_levels_are_seeded_and_change_nothing_else() -> None:
+    a, b = envs.make("foraging", food_levels="team"), envs.make("foraging", food_levels="team")
+    fixed = envs.make("foraging")
+    a.reset(seed=11)
+    b.reset(seed=11)
+    fixed.reset(seed=11)
+    assert np.array_equal(a._lbf.field, b._lbf.field)
+    assert np.array_equal(a._lbf.field > 0, fixed._lbf.field > 0)  # lbforaging's positions
+    assert [p.position for p in a._lbf.players] == [p.position for p in fixed._lbf.players]
+    assert a.spec().options["food_levels"] == "team"
+    assert fixed.spec().options["food_levels"] == "fixed"
+
+
 def test_normalize_reward_gives_lbforagings_normalised_share() -> None:
     env = started(normalize_reward=True, step_penalty=0.0)
     env.set_state(field_with((3, 3, 2), (5, 6, 3)), positions=[(3, 2), (0, 7)], levels=[2, 1])
@@ -254,6 +295,7 @@ def test_missing_actions_are_rejected() -> None:
         ({"max_food_level": 0}, "'max_food_level'"),
         ({"min_player_level": 3}, "'max_player_level'"),
         ({"step_penalty": -1}, "'step_penalty'"),
+        ({"food_levels": "paper"}, "'food_levels' must be one of fixed, team, got 'paper'"),
         ({"normalize_reward": "yes"}, "'normalize_reward' must be true or false"),
         ({"render_mode": "human"}, "unknown render_mode 'human'"),
         ({"grid_observation": True}, "unknown foraging option\\(s\\) 'grid_observation'"),
