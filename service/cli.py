@@ -83,7 +83,7 @@ def serve(
                            log_level=log_level, workers=workers)
     try:
         if workers > 1:
-            from service.serve import supervise
+            from service.supervisor import supervise
 
             store.close()  # each worker opens its own; the supervisor forks them holding none
             status = supervise(settings, options, database_url, artifact_root)
