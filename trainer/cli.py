@@ -274,18 +274,13 @@ def _resumes(saved: dict[str, Any]) -> str:
             f"(saved {when})")
 
 
-def _step_budget(job: Any) -> int:
-    """A GPL job's budget in env steps (its ``gpl.env_steps``); 0: the job counts episodes."""
-    return int(job.gpl.get("env_steps", 0)) if job.kind == "gpl" else 0
-
-
 def _budget(job: Any) -> str:
-    steps = _step_budget(job)
+    steps = job.env_steps
     return f"{steps:,} env steps" if steps else f"{job.episodes} episodes"
 
 
 def _done_of_budget(job: Any, stats: dict[str, float]) -> str:
-    steps = _step_budget(job)
+    steps = job.env_steps
     episodes = f"{stats.get('episodes', 0):.0f}"
     if steps:
         return f"{stats.get('env_steps', 0):,.0f}/{steps:,} env steps, {episodes} episodes"
@@ -300,12 +295,12 @@ def _plan_progress(plan: Any, *, enabled: bool) -> Iterator[tuple[Any, Any]]:
     bars = Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
                     TextColumn("{task.fields[speed]:>12} {task.fields[ret]:>28} {task.fields[state]}"),
                     TimeElapsedColumn(), disable=not enabled)
-    tasks = {j.id: bars.add_task(j.id, total=_step_budget(j) or j.episodes, start=False, speed="", ret="",
+    tasks = {j.id: bars.add_task(j.id, total=j.env_steps or j.episodes, start=False, speed="", ret="",
                                  state="waiting")
              for j in plan.jobs}
 
     def on_progress(job_id: str, stats: dict[str, float]) -> None:
-        counted = "env_steps" if _step_budget(plan.job(job_id)) else "episodes"
+        counted = "env_steps" if plan.job(job_id).env_steps else "episodes"
         fields: dict[str, Any] = {"completed": stats.get(counted, 0)}
         if "attempt" in stats:
             status = "abandoned" if stats.get("abandoned") else "running"

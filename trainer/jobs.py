@@ -58,6 +58,11 @@ class JobSpec:
     critic_calibration: dict[str, Any] | None = None
     """Interaction jobs: ``trainer.calibration.CalibrationConfig`` fields; None: no calibration."""
 
+    @property
+    def env_steps(self) -> int:
+        """A GPL job's budget in env steps (its ``gpl.env_steps``); 0: the budget is ``episodes``."""
+        return int(self.gpl.get("env_steps") or 0) if self.kind == "gpl" else 0
+
 
 @dataclass(frozen=True)
 class RunContext:
@@ -286,8 +291,7 @@ def _register(store: PolicyStore, job: JobSpec, ctx: RunContext, spec: dict[str,
     meta = meta | {
         "plan": {"name": job.plan, "job": job.id, "fingerprint": job.fingerprint},
         "seed": job.seed,
-        "budget": {"episodes": job.episodes}
-        | ({"env_steps": job.gpl["env_steps"]} if job.gpl.get("env_steps") else {}),
+        "budget": {"episodes": job.episodes} | ({"env_steps": job.env_steps} if job.env_steps else {}),
         "env_options": job.env_options,
         "env_revision": envs.make(job.env).spec().revision,
         "code_revision": ctx.code_revision,
