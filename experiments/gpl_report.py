@@ -33,7 +33,7 @@ import numpy as np
 from policy_store.errors import StoreError
 from policy_store.networks import parse_spec
 from policy_store.store import PolicyStore
-from trainer.evaluate import SEED_ALIAS
+from trainer.evaluate import SEED_ALIAS, STAGE_OPTIONS
 from trainer.fast import FastNetwork
 from trainer.gpl import GPLConfig, load_network, open_episodes
 from trainer.stats import mean_ci, welch
@@ -56,10 +56,12 @@ def _seeds(store: PolicyStore) -> list[int]:
 
 
 def _play(network: Any, task: FastNetwork, config: GPLConfig, learner: str, episodes: int,
-          agents: int | None, joint: FastNetwork | None = None) -> dict[str, Any]:
+          agents: int | None, joint: FastNetwork | None = None, *,
+          options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Mean learner's reward and team food over the episodes (same seeds for every learner), and
-    the team's food per episode."""
-    kwargs: dict[str, Any] = {"env_options": {}, "episodes": episodes, "seed": EVAL_SEED, "agents": agents}
+    the team's food per episode, in the world ``options`` (GPL's training env options)."""
+    kwargs: dict[str, Any] = {"env_options": dict(options or {}), "episodes": episodes, "seed": EVAL_SEED,
+                              "agents": agents}
     net = network if learner == "gpl" else None
     baseline = "task" if learner == "task" else "random"
     own, team = open_episodes(net, task, config, baseline=baseline,
@@ -100,20 +102,23 @@ def measure(store: PolicyStore, episodes: int, reuse: dict[str, Any] | None = No
         network = load_network(gpl.version.spec, gpl.tensors)
         meta = gpl.version.metadata
         config = GPLConfig.from_dict(meta["hyperparameters"])
+        world = {k: v for k, v in (meta.get("env_options") or {}).items() if k not in STAGE_OPTIONS}
         row: dict[str, Any] = {"version": str(gpl.version.ref), "teammates": str(task_loaded.version.ref),
+                               "env_options": world,
                                "training_cost": meta.get("training_cost"),
                                "greedy_curve": meta.get("curves", {}).get("greedy"),
                                "summary": meta.get("summary"), "fixed": {}, "open": {}}
         for n in TEAM_SIZES:
-            row["fixed"][str(n)] = {learner: _play(network, task, config, learner, episodes, n)
+            row["fixed"][str(n)] = {learner: _play(network, task, config, learner, episodes, n, options=world)
                                     for learner in LEARNERS}
         joint = _joint_learner(store, s, 5)  # Fig. 10's scenario: GPL against the joint learner
         if joint is not None:
             five = row["fixed"]["5"]
-            five["joint"] = _play(network, task, config, "joint", episodes, 5, joint)
+            five["joint"] = _play(network, task, config, "joint", episodes, 5, joint, options=world)
             row["gpl_vs_joint_5_agents_over_episodes"] = welch(five["gpl"]["team_per_episode"],
                                                                five["joint"]["team_per_episode"]).to_dict()
-        row["open"] = {learner: _play(network, task, config, learner, episodes, None) for learner in LEARNERS}
+        row["open"] = {learner: _play(network, task, config, learner, episodes, None, options=world)
+                       for learner in LEARNERS}
         row["eval_wall_s"] = round(time.perf_counter() - t0, 1)
         per_seed[s] = row
         print(f"seed {s}: 5 agents {row['fixed']['5']}, {row['eval_wall_s']} s", flush=True)
