@@ -56,9 +56,9 @@ def evaluate_command(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
-    options: dict[str, object] = {}
-    if env == "cooking":
-        options["scenario"] = scenario or "interaction"
+    options: dict[str, object] = dict(envs.coexistence_options(env))
+    if scenario is not None:
+        options["scenario"] = scenario
     try:
         options |= parse_options(env_option or [], "--env-option")
         sc = ev.Scenario(env, agents, tuple(tuple(c.split(",")) for c in combination), options)

@@ -103,8 +103,8 @@ class LiveEpisodes:
         from trainer.evaluate import trained_options
 
         options: dict[str, Any] = {"n_agents": n_agents, "goals": goals, "render_mode": "rgb_array"}
-        if env_name == "cooking" and n_agents > 1:
-            options["scenario"] = "interaction"
+        if n_agents > 1:
+            options = envs.coexistence_options(env_name) | options
         try:  # in the world the task policies were trained in (cooking: plates per agent)
             options = trained_options(self.engine.store, env_name, goals,
                                       self.engine.settings.default_alias, options)

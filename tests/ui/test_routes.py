@@ -19,6 +19,7 @@ from service.ui import ConsoleSettings
 from service.ui.episodes import LiveEpisodes
 from service.ui.reports import figure_path, find_reports
 from tests.ui.populate import register_cooking
+from trainer import envs
 
 
 @pytest.fixture(scope="module")
@@ -157,6 +158,17 @@ def test_live_episodes_are_bounded_and_time_out(store: PolicyStore) -> None:
     time.sleep(0.3)
     live.create("cooking", 1, "task", None, 3)  # the idle two were closed
     assert len(live) == 1
+
+
+def test_a_live_episode_with_others_plays_the_envs_coexistence_options(store: PolicyStore) -> None:
+    """Cooking with two agents lays its ingredients out for interaction (its class's
+    ``coexistence_options``); alone it keeps the task layout; environments that declare none get none."""
+    assert envs.coexistence_options("cooking") == {"scenario": "interaction"}
+    assert envs.coexistence_options("particle") == envs.coexistence_options("foraging") == {}
+    live = LiveEpisodes(Engine(store), capacity=4, idle_s=60)
+    pair, _ = live.create("cooking", 2, "perfect_gi", None, 3)
+    alone, _ = live.create("cooking", 1, "task", None, 4)
+    assert pair.env.scenario == "interaction" and alone.env.scenario == "task"
 
 
 def test_reports_are_found_and_figures_cannot_leave_the_root(tmp_path: Path) -> None:

@@ -110,6 +110,12 @@ def make(name: str, **options: Any) -> Any:
     return env
 
 
+def coexistence_options(name: str) -> dict[str, Any]:
+    """The options environment ``name`` plays an episode with others in (its class's
+    ``coexistence_options``; empty for most)."""
+    return dict(getattr(make(name), "coexistence_options", {}))
+
+
 def resolve(name: str) -> str:
     """The name the store records for ``name``: itself, or the ``spec().name`` of a
     ``module:factory`` (which from then on resolves in this process and its children)."""
@@ -134,4 +140,5 @@ def _carry(env: Any, target: str) -> None:
 
 
 __all__ = ["ENTRY_POINT_GROUP", "GI_HISTORY", "VIEWS", "CoexistEnvMixin", "EnvSpec",
-           "UnknownEnvironmentError", "factory", "make", "names", "refresh", "resolve"]
+           "UnknownEnvironmentError", "coexistence_options", "factory", "make", "names", "refresh",
+           "resolve"]

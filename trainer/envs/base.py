@@ -24,7 +24,7 @@ memory with the environment's goal-inference history: copy them before modifying
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -72,6 +72,11 @@ class CoexistEnvMixin:
     """
 
     goals: tuple[str, ...]
+    coexistence_options: ClassVar[dict[str, Any]] = {}
+    """Options an episode with other agents present is played with, unless it says otherwise
+    (cooking: ``scenario = "interaction"``, each recipe's ingredients laid out across the wall);
+    evaluation, the console's live episodes and ``coexist evaluate`` read it through
+    :func:`trainer.envs.coexistence_options`."""
 
     def spec(self) -> EnvSpec:
         """The environment's declared interface for these options."""

@@ -291,6 +291,7 @@ class CookingEnv(ParallelEnv[str, np.ndarray, int], CoexistEnvMixin):
         "is_parallelizable": True,
     }
     goals = GOALS
+    coexistence_options: ClassVar[dict[str, Any]] = {"scenario": "interaction"}
 
     def __init__(
         self,
