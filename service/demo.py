@@ -25,7 +25,12 @@ import click
 from policy_store.artifacts import encode_safetensors
 from policy_store.networks import init_tensors, paper_spec, parse_spec
 
-ROOT = Path(os.environ.get("COEXIST_DEMO_DIR", "runs/demo")).resolve()
+
+def demo_dir() -> Path:
+    """Where the demo keeps its store: ``COEXIST_DEMO_DIR``, read when the demo runs (runs/demo)."""
+    return Path(os.environ.get("COEXIST_DEMO_DIR", "runs/demo")).resolve()
+
+
 ZOO = Path(__file__).resolve().parents[1] / "zoo"
 STEPS = 30
 ROBOT_GOAL = "tomato_lettuce"  # the left-room recipe the zoo's cooking policies learnt best
@@ -59,9 +64,9 @@ def _write_policy(kind: str, env: dict[str, object], seed: int) -> list[str]:
     view = {"task": "task", "interaction": "interaction", "goal_inference": "goal_inference"}[kind]
     spec = paper_spec(kind, shapes[view], action_count=int(env["action_count"]),  # type: ignore[call-overload]
                       goal_count=len(env["goals"]))  # type: ignore[arg-type]
-    weights = ROOT / f"{kind}-{seed}.safetensors"
+    weights = demo_dir() / f"{kind}-{seed}.safetensors"
     weights.write_bytes(encode_safetensors(init_tensors(parse_spec(spec), seed)))
-    spec_path = ROOT / f"{kind}.spec.json"
+    spec_path = demo_dir() / f"{kind}.spec.json"
     spec_path.write_text(json.dumps(spec, indent=2))
     return ["--weights", str(weights), "--spec", str(spec_path)]
 
@@ -163,13 +168,14 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
 
 
 def main() -> None:
-    if ROOT.exists():
-        shutil.rmtree(ROOT)
-    ROOT.mkdir(parents=True)
-    os.environ["COEXIST_DATABASE_URL"] = f"sqlite:///{ROOT / 'store.sqlite'}"
-    os.environ["COEXIST_ARTIFACT_ROOT"] = str(ROOT / "artifacts")
+    root = demo_dir()
+    if root.exists():
+        shutil.rmtree(root)
+    root.mkdir(parents=True)
+    os.environ["COEXIST_DATABASE_URL"] = f"sqlite:///{root / 'store.sqlite'}"
+    os.environ["COEXIST_ARTIFACT_ROOT"] = str(root / "artifacts")
     os.environ.setdefault("COEXIST_USER", "demo-operator")
-    print(f"coexist demo — an embedded store in {ROOT}")
+    print(f"coexist demo — an embedded store in {root}")
     print("(the zoo in zoo/ holds the trained policies; the store tour below registers extra ones "
           "with random weights, and so does the episode for whatever the zoo lacks)")
 
@@ -182,7 +188,7 @@ def main() -> None:
     from trainer import envs
 
     cooking = envs.make("cooking").spec().as_dict()
-    meta = ROOT / "metadata.json"
+    meta = root / "metadata.json"
     meta.write_text(json.dumps({"seed": 1, "hyperparameters": {"lr": 3e-4, "gamma": 0.99},
                                 "metrics": {"note": "random weights for the demo"}}))
     # The tour works on the "staging" alias, so the zoo's trained "production" versions (the ones
@@ -196,9 +202,9 @@ def main() -> None:
          *_write_policy("interaction", cooking, 3), "--trained-against", first)
     _run("store", "register", "cooking", "task", "not_a_recipe", *_write_policy("task", cooking, 4),
          expect_fail=True)
-    (ROOT / "evil.pkl").write_bytes(b"\x80\x04\x95" + bytes(32))
+    (root / "evil.pkl").write_bytes(b"\x80\x04\x95" + bytes(32))
     _run("store", "register", "cooking", "task", "tomato_lettuce", "--weights",
-         str(ROOT / "evil.pkl"), "--spec", str(ROOT / "task.spec.json"), expect_fail=True)
+         str(root / "evil.pkl"), "--spec", str(root / "task.spec.json"), expect_fail=True)
 
     _run("store", "list", "--env", "cooking")
     _run("store", "show", f"cooking/interaction/bread_carrot@{_latest_number('interaction', 'bread_carrot')}")
@@ -215,7 +221,7 @@ def main() -> None:
     store = PolicyStore.open()
     digest = store.get_version(second).digest
     store.close()
-    victim = ROOT / "artifacts" / "sha256" / digest[:2] / digest
+    victim = root / "artifacts" / "sha256" / digest[:2] / digest
     data = bytearray(victim.read_bytes())
     data[-1] ^= 0xFF
     victim.write_bytes(bytes(data))
@@ -223,7 +229,7 @@ def main() -> None:
     _run("store", "verify", expect_fail=True)
     _run("store", "audit")
     _serve_and_call(cooking)
-    print(f"\nThe store is in {ROOT}; point COEXIST_DATABASE_URL at it to explore:\n"
+    print(f"\nThe store is in {root}; point COEXIST_DATABASE_URL at it to explore:\n"
           f"  export COEXIST_DATABASE_URL={os.environ['COEXIST_DATABASE_URL']} "
           f"COEXIST_ARTIFACT_ROOT={os.environ['COEXIST_ARTIFACT_ROOT']}\n"
           "  .venv/bin/coexist store --help")

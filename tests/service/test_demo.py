@@ -17,12 +17,9 @@ def test_demo_runs_and_leaves_an_inspectable_store(
 ) -> None:
     monkeypatch.setenv("COEXIST_DEMO_DIR", str(tmp_path / "demo"))
     monkeypatch.setenv("COEXIST_DEMO_KEEP_SERVING", "0")
-    import importlib
-
     import service.demo as demo
 
-    importlib.reload(demo)  # ROOT is read from the environment at import
-    demo.main()
+    demo.main()  # COEXIST_DEMO_DIR is read when the demo runs, not at import
     out = capsys.readouterr().out
     store = PolicyStore.open(f"sqlite:///{tmp_path / 'demo' / 'store.sqlite'}",
                              str(tmp_path / "demo" / "artifacts"))

@@ -192,8 +192,9 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
         return self._action_spaces[agent]
 
     def options(self) -> dict[str, Any]:
-        """The environment-defining options (JSON-able; no render settings)."""
-        return {
+        """The environment-defining options (JSON-able; no render settings). ``food_levels`` only
+        when not lbforaging's ``fixed``: stores that declared foraging before it existed match."""
+        options: dict[str, Any] = {
             "n_agents": len(self.possible_agents),
             "max_steps": self.max_steps,
             "field_size": self.field_size,
@@ -203,11 +204,13 @@ class ForagingEnv(ParallelEnv, CoexistEnvMixin):
             "min_player_level": self.min_player_level,
             "max_player_level": self.max_player_level,
             "force_coop": self.force_coop,
-            "food_levels": self.food_levels,
             "step_penalty": self.step_penalty,
             "load_penalty": self.load_penalty,
             "normalize_reward": self.normalize_reward,
         }
+        if self.food_levels != "fixed":
+            options["food_levels"] = self.food_levels
+        return options
 
     def spec(self) -> EnvSpec:
         """Views: task and interaction (4, F, F), goal inference (3, 4, F, F); 6 actions, 1 goal."""

@@ -121,7 +121,7 @@ def test_team_food_levels_are_seeded_and_change_nothing_else() -> None:
     assert np.array_equal(a._lbf.field > 0, fixed._lbf.field > 0)  # lbforaging's positions
     assert [p.position for p in a._lbf.players] == [p.position for p in fixed._lbf.players]
     assert a.spec().options["food_levels"] == "team"
-    assert fixed.spec().options["food_levels"] == "fixed"
+    assert "food_levels" not in fixed.spec().options  # as declared before the option existed
 
 
 def test_normalize_reward_gives_lbforagings_normalised_share() -> None:
