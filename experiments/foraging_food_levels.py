@@ -7,7 +7,8 @@ acting alone (actions sampled from it, as the service would) against a uniformly
 the same fields, in the world the policy was trained in (its ``metadata.env_options``; n_agents
 1): the episode return (food loaded less the step penalty), how often the field is cleared, the
 steps taken, and a Welch t-test over training seeds (``trainer.stats.welch``) of the policy's
-per-seed means against the random agent's.
+per-seed means against the random agent's; and, from the version's ``curves.episode_return``, the
+training return of its first and last tenth of episodes (Fig. 5's measure), Welch over seeds.
 
 Run it once per store, each store trained by one food-level rule (``docs/env-foraging.md``,
 ``food_levels``); each run adds its rule's entry to the figures file:
@@ -68,6 +69,21 @@ def play(policy: FastNetwork | None, options: dict[str, Any], episodes: int,
     return out
 
 
+def clearable(options: dict[str, Any], fields: int = 1000) -> dict[str, float]:
+    """Per team size 1–5: the share of ``fields`` reset fields (seeds 0 …) whose every food the
+    whole team could load together (its level at most the agents' summed level)."""
+    out = {}
+    for n in range(1, 6):
+        env = ForagingEnv(**{**options, "n_agents": n})
+        ok = 0
+        for seed in range(fields):
+            env.reset(seed=seed)
+            lbf = env.lbf
+            ok += int(lbf.field.max() <= sum(int(p.level) for p in lbf.players))
+        out[str(n)] = ok / fields
+    return out
+
+
 def measure(store: PolicyStore, episodes: int, plan: str | None) -> dict[str, Any]:
     """Per training seed: the task policy's and the random agent's per-episode means, and the tests."""
     seeds = alias_training_seeds(store, "foraging", plan=plan)
@@ -85,16 +101,26 @@ def measure(store: PolicyStore, episodes: int, plan: str | None) -> dict[str, An
         options = trained
         policy = FastNetwork(parse_spec(loaded.version.spec), loaded.tensors)
         base = EVAL_SEED + 1000 * s
+        returns = np.asarray(loaded.version.metadata.get("curves", {}).get("episode_return", []))
+        tenth = max(1, len(returns) // 10)
         per_seed[str(s)] = {"version": str(loaded.version.ref),
                             "policy": _means(play(policy, trained, episodes, base)),
-                            "random": _means(play(None, trained, episodes, base))}
+                            "random": _means(play(None, trained, episodes, base)),
+                            "training": {"first_tenth": float(returns[:tenth].mean()),
+                                         "last_tenth": float(returns[-tenth:].mean())}}
     summary: dict[str, Any] = {}
     for metric in METRICS:
         a = [per_seed[str(s)]["policy"][metric] for s in seeds]
         b = [per_seed[str(s)]["random"][metric] for s in seeds]
         summary[metric] = {"policy": mean_ci(a).to_dict(), "random": mean_ci(b).to_dict(),
                            "welch": welch(a, b).to_dict()}
+    first = [per_seed[str(s)]["training"]["first_tenth"] for s in seeds]
+    last = [per_seed[str(s)]["training"]["last_tenth"] for s in seeds]
+    summary["training_return"] = {"last_tenth": mean_ci(last).to_dict(),
+                                  "first_tenth": mean_ci(first).to_dict(),
+                                  "welch": welch(last, first).to_dict()}
     return {"training_seeds": seeds, "episodes_per_seed": episodes, "env_options": options or {},
+            "clearable_fields": clearable(options or {}),
             "plan": plan, "wall_time_s": round(time.perf_counter() - t0, 1), "per_seed": per_seed,
             "summary": summary}
 
@@ -114,6 +140,19 @@ def render(figures: dict[str, Any]) -> str:
             lines.append(f"| {label} | {metric} | {p['mean']:.3f} ± {p['ci95']:.3f} | "
                          f"{r['mean']:.3f} ± {r['ci95']:.3f} | {test['diff']:+.3f} | "
                          f"{test['p']:.2g} | {len(entry['training_seeds'])} × {entry['episodes_per_seed']} |")
+    lines += ["", "| food levels | fields the team can clear, 1 agent | 2 | 3 | 4 | 5 |",
+              "|---|---|---|---|---|---|"]
+    for label, entry in figures["labels"].items():
+        share = entry["clearable_fields"]
+        lines.append(f"| {label} | " + " | ".join(f"{share[str(n)]:.1%}" for n in range(1, 6)) + " |")
+    lines += ["", "| food levels | training return, last tenth | first tenth | last − first | p (Welch) "
+              "| seeds |", "|---|---|---|---|---|---|"]
+    for label, entry in figures["labels"].items():
+        row = entry["summary"]["training_return"]
+        last, first, test = row["last_tenth"], row["first_tenth"], row["welch"]
+        lines.append(f"| {label} | {last['mean']:.3f} ± {last['ci95']:.3f} | {first['mean']:.3f} ± "
+                     f"{first['ci95']:.3f} | {test['diff']:+.3f} | {test['p']:.2g} | "
+                     f"{len(entry['training_seeds'])} |")
     return "\n".join(lines)
 
 
