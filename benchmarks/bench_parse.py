@@ -1,0 +1,94 @@
+"""Does ``service.rest.fastparse`` still earn its keep? Parsing a ``/v1/act`` body three ways.
+
+For the same request (cooking with 3 others and their histories, the largest body; particle with
+4 others; foraging with 4 others), the time to turn the body into the engine's ``ActRequest``:
+
+- **fastparse**: the JSON body by orjson straight into float32 arrays (``parse_act``);
+- **pydantic**: the JSON body by pydantic-core (``ActRequestIn.model_validate_json(...).to_request()``),
+  the path every body takes that the fast path declines, and the one left if fastparse goes. It
+  leaves Python lists, which the engine then turns into float32 arrays: **pydantic + arrays**
+  adds that conversion (``np.asarray(..., float32)`` of every observation and history), the fair
+  comparison with fastparse, which ends with arrays;
+- **binary**: the KServe-v2 binary tensor body (``service.rest.binary.parse_act``), what
+  ``RestClient`` sends by default.
+
+Both JSON parsers must give the same arrays (checked here). Writes ``benchmarks/results/parse.json``
+with each median and the ratios (pydantic + arrays) / fastparse and fastparse / binary, in one run.
+"""
+
+from __future__ import annotations
+
+import functools
+import statistics
+from typing import Any
+
+import numpy as np
+import orjson
+
+from benchmarks.common import time_each, write_result
+from benchmarks.fixtures import case_request
+from service.client import encode_act, request_to_json
+from service.rest import binary
+from service.rest.fastparse import parse_act
+from service.rest.models import ActRequestIn
+
+CASES = (("cooking", 3, True), ("particle", 4, False), ("foraging", 4, True))
+REPEAT = 300
+
+
+def _same(a: Any, b: Any) -> bool:
+    def arrays(req: Any) -> list[np.ndarray]:
+        out = [np.asarray(req.observation, dtype=np.float32)]
+        for o in req.others:
+            out.append(np.asarray(o.observation, dtype=np.float32))
+            if o.history is not None:
+                out.append(np.asarray(o.history, dtype=np.float32))
+        return out
+
+    return all(np.array_equal(x, y) for x, y in zip(arrays(a), arrays(b), strict=True))
+
+
+def _pydantic(body: bytes) -> Any:
+    return ActRequestIn.model_validate_json(body).to_request()
+
+
+def _pydantic_arrays(body: bytes) -> list[np.ndarray]:
+    req = _pydantic(body)
+    out = [np.asarray(req.observation, dtype=np.float32)]
+    for o in req.others:
+        out.append(np.asarray(o.observation, dtype=np.float32))
+        if o.history is not None:
+            out.append(np.asarray(o.history, dtype=np.float32))
+    return out
+
+
+def main() -> None:
+    figures: dict[str, Any] = {}
+    for env_name, others, history in CASES:
+        req = case_request(env_name, others, history=history, as_lists=True)
+        body = orjson.dumps(request_to_json(req))
+        raw, headers = encode_act(req, compact=False)
+        header_length = headers["Inference-Header-Content-Length"]
+        fast, slow = parse_act(body), ActRequestIn.model_validate_json(body).to_request()
+        assert fast is not None and _same(fast, slow) and _same(fast, binary.parse_act(raw, header_length))
+        times = {
+            "fastparse": time_each(functools.partial(parse_act, body), REPEAT),
+            "pydantic": time_each(functools.partial(_pydantic, body), REPEAT),
+            "pydantic_arrays": time_each(functools.partial(_pydantic_arrays, body), REPEAT),
+            "binary": time_each(functools.partial(binary.parse_act, raw, header_length), REPEAT),
+        }
+        medians = {k: statistics.median(v) * 1e6 for k, v in times.items()}
+        figures[f"{env_name}-{others}-others"] = {
+            "json_bytes": len(body), "binary_bytes": len(raw),
+            "median_us": {k: round(v, 1) for k, v in medians.items()},
+            "pydantic_over_fastparse": round(medians["pydantic"] / medians["fastparse"], 2),
+            "pydantic_arrays_over_fastparse": round(medians["pydantic_arrays"] / medians["fastparse"], 2),
+            "fastparse_over_binary": round(medians["fastparse"] / medians["binary"], 2),
+            "repeat": REPEAT,
+        }
+        print(f"{env_name}: {figures[f'{env_name}-{others}-others']}", flush=True)
+    print(write_result("parse", figures))
+
+
+if __name__ == "__main__":
+    main()
