@@ -1,19 +1,21 @@
-"""Does ``service.rest.fastparse`` still earn its keep? Parsing a ``/v1/act`` body three ways.
+"""A ``/v1/act`` body parsed as JSON and as binary tensors.
 
 For the same request (cooking with 3 others and their histories, the largest body; particle with
 4 others; foraging with 4 others), the time to turn the body into the engine's ``ActRequest``:
 
-- **fastparse**: the JSON body by orjson straight into float32 arrays (``parse_act``);
 - **pydantic**: the JSON body by pydantic-core (``ActRequestIn.model_validate_json(...).to_request()``),
-  the path every body takes that the fast path declines, and the one left if fastparse goes. It
-  leaves Python lists, which the engine then turns into float32 arrays: **pydantic + arrays**
-  adds that conversion (``np.asarray(..., float32)`` of every observation and history), the fair
-  comparison with fastparse, which ends with arrays;
+  as the REST adapter parses it. It leaves Python lists, which the engine then turns into float32
+  arrays: **pydantic + arrays** adds that step (``np.asarray(..., float32)`` of every observation
+  and history);
 - **binary**: the KServe-v2 binary tensor body (``service.rest.binary.parse_act``), what
   ``RestClient`` sends by default.
 
-Both JSON parsers must give the same arrays (checked here). Writes ``benchmarks/results/parse.json``
-with each median and the ratios (pydantic + arrays) / fastparse and fastparse / binary, in one run.
+Both give the same arrays (checked here). Writes ``benchmarks/results/parse.json`` with each
+median and the ratio (pydantic + arrays) / binary, in one run.
+
+A third parser, orjson straight into float32 arrays, was measured here beside these (commit
+c06ddf5, its ``parse.json``): 4–26% faster than pydantic + arrays, while binary was 4.5–25× faster
+than it on the cooking and foraging bodies; it was removed as a second copy of the request schema.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ from benchmarks.common import time_each, write_result
 from benchmarks.fixtures import case_request
 from service.client import encode_act, request_to_json
 from service.rest import binary
-from service.rest.fastparse import parse_act
 from service.rest.models import ActRequestIn
 
 CASES = (("cooking", 3, True), ("particle", 4, False), ("foraging", 4, True))
@@ -69,10 +70,8 @@ def main() -> None:
         body = orjson.dumps(request_to_json(req))
         raw, headers = encode_act(req, compact=False)
         header_length = headers["Inference-Header-Content-Length"]
-        fast, slow = parse_act(body), ActRequestIn.model_validate_json(body).to_request()
-        assert fast is not None and _same(fast, slow) and _same(fast, binary.parse_act(raw, header_length))
+        assert _same(_pydantic(body), binary.parse_act(raw, header_length))
         times = {
-            "fastparse": time_each(functools.partial(parse_act, body), REPEAT),
             "pydantic": time_each(functools.partial(_pydantic, body), REPEAT),
             "pydantic_arrays": time_each(functools.partial(_pydantic_arrays, body), REPEAT),
             "binary": time_each(functools.partial(binary.parse_act, raw, header_length), REPEAT),
@@ -81,9 +80,7 @@ def main() -> None:
         figures[f"{env_name}-{others}-others"] = {
             "json_bytes": len(body), "binary_bytes": len(raw),
             "median_us": {k: round(v, 1) for k, v in medians.items()},
-            "pydantic_over_fastparse": round(medians["pydantic"] / medians["fastparse"], 2),
-            "pydantic_arrays_over_fastparse": round(medians["pydantic_arrays"] / medians["fastparse"], 2),
-            "fastparse_over_binary": round(medians["fastparse"] / medians["binary"], 2),
+            "pydantic_arrays_over_binary": round(medians["pydantic_arrays"] / medians["binary"], 2),
             "repeat": REPEAT,
         }
         print(f"{env_name}: {figures[f'{env_name}-{others}-others']}", flush=True)

@@ -33,7 +33,7 @@ from benchmarks.fixtures import COOKING_RIGHT_GOALS, build_store, case_request
 from service.client import encode_act, encode_batch, request_to_json
 from service.engine import Engine
 from service.process import free_port
-from service.rest.fastparse import parse_act
+from service.rest.models import ActRequestIn
 from service.schema import ActRequest, OtherAgent
 
 REPO = Path(__file__).resolve().parents[1]
@@ -119,9 +119,8 @@ def _case(env_name: str, others: int, history: bool, goals: tuple[str, ...] | No
                              sample=True, seed=0)
         body = orjson.dumps(request_to_json(req))
         # The engine's own time on the request as the server's engine gets it: parsed from this
-        # very body (float32 arrays), so that what is left of the total is the adapter's.
-        parsed_req = parse_act(body)
-        assert parsed_req is not None
+        # very body, so that what is left of the total is the adapter's.
+        parsed_req = ActRequestIn.model_validate_json(body).to_request()
         engine = Engine(store)
         engine.act(parsed_req)
         # Timed in the same rounds as the servers (below): what the machine's load does to one, it

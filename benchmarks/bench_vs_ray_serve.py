@@ -236,11 +236,10 @@ class EngineReplica:
     async def __call__(self, request: Any) -> Any:
         from starlette.responses import Response
 
-        from service.rest.fastparse import parse_act
         from service.rest.models import ActRequestIn
 
         body = await request.body()
-        req = parse_act(body) or ActRequestIn.model_validate_json(body).to_request()
+        req = ActRequestIn.model_validate_json(body).to_request()
         return Response(orjson.dumps(self.engine.act(req).to_dict()), media_type="application/json")
 
 

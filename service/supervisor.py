@@ -1,9 +1,10 @@
 """`coexist serve --workers N`: a supervisor over N worker processes on the same ports.
 
 :func:`supervise` binds the REST and gRPC ports once (SO_REUSEPORT,
-:func:`service.serve.reuse_port_socket`; port 0 picks one), forks N workers, each running :func:`service.serve.serve` over a store of its
-own, forwards SIGTERM/SIGINT to every worker, restarts one that dies unexpectedly (with a bounded
-backoff) and exits 0 once all have drained. docs/service.md, "Workers", is the reference.
+:func:`service.serve.reuse_port_socket`; port 0 picks one), forks N workers, each running
+:func:`service.serve.serve` over a store of its own, forwards SIGTERM/SIGINT to every worker,
+restarts one that dies unexpectedly (with a bounded backoff) and exits 0 once all have drained.
+docs/service.md, "Workers", is the reference.
 """
 
 from __future__ import annotations

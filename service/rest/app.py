@@ -1,11 +1,9 @@
 """The REST API: ``POST /v1/act``, ``POST /v1/act/batch``, health, readiness, metrics, OpenAPI.
 
 Errors are RFC 9457 problem details (``application/problem+json``) naming the field; bad input is
-a 4xx, never a 500. A plainly valid body is parsed by orjson straight into numpy arrays
-(:mod:`service.rest.fastparse`); anything else by pydantic-core (``model_validate_json``), which
-gives its coercions and its errors. A body of binary tensors (``application/octet-stream``) is
-read by :mod:`service.rest.binary`. Answers are encoded with orjson: the per-step path does no
-more work than it must.
+a 4xx, never a 500. A JSON body is parsed by pydantic-core (``model_validate_json``) against
+:mod:`service.rest.models`; a body of binary tensors (``application/octet-stream``), the fast
+path for large observations, by :mod:`service.rest.binary`. Answers are encoded with orjson.
 """
 
 from __future__ import annotations
@@ -31,7 +29,6 @@ from service.engine import Engine
 from service.errors import InvalidRequestError, ServiceError
 from service.offloop import StoreCalls
 from service.rest import binary
-from service.rest.fastparse import parse_act, parse_batch
 from service.rest.limits import BodyLimit, require_json
 from service.rest.models import ActBatchIn, ActBatchOut, ActRequestIn, ActResponseOut, Problem
 from service.rest.problems import PROBLEM, problem, service_problem
@@ -178,9 +175,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
         else:
             require_json(request)
             body = await request.body()  # its size and its time are BodyLimit's (service.rest.limits)
-            # orjson straight to numpy when the body is plainly valid; pydantic for the rest (its
-            # errors), as before.
-            req = parse_act(body) or ActRequestIn.model_validate_json(body).to_request()
+            req = ActRequestIn.model_validate_json(body).to_request()
         answer = await calls.act(req)
         return Response(orjson.dumps(answer.to_dict()), media_type="application/json")
 
@@ -191,9 +186,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
         else:
             require_json(request)
             body = await request.body()
-            parsed = parse_batch(body)
-            reqs = parsed if parsed is not None else [
-                r.to_request() for r in ActBatchIn.model_validate_json(body).requests]
+            reqs = [r.to_request() for r in ActBatchIn.model_validate_json(body).requests]
         if len(reqs) > settings.max_batch:
             raise InvalidRequestError(
                 f"a batch holds at most {settings.max_batch} requests, got {len(reqs)}",

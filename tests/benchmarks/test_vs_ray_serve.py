@@ -16,7 +16,7 @@ from benchmarks.bench_vs_ray_serve import CASES, ModuleLoop, case_body, zoo_stor
 from policy_store.store import PolicyStore
 from service.client import request_to_json
 from service.engine import Engine
-from service.rest.fastparse import parse_act
+from service.rest.models import ActRequestIn
 from service.schema import ActRequest, OtherAgent
 from tests.service.helpers import populate, toy_obs, toy_request
 
@@ -47,8 +47,7 @@ def zoo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PolicyStore]:
 @pytest.mark.parametrize("case", list(CASES))
 def test_the_loop_answers_as_the_engine_on_the_zoo(zoo: PolicyStore, case: str) -> None:
     body = case_body(case)
-    req = parse_act(body)
-    assert req is not None
+    req = ActRequestIn.model_validate_json(body).to_request()
     want = Engine(zoo).act(req).to_dict()
     got = ModuleLoop(zoo, [CASES[case][0]]).step(orjson.loads(body))
     _assert_same(want, got)
