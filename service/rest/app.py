@@ -115,6 +115,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
                     "at a time. Errors are RFC 9457 problem details.",
     )
     app.state.engine = engine
+    app.state.auth = auth  # the registry's scope dependencies read it (service.rest.registry)
     app.state.draining = False
     calls = StoreCalls(engine, settings.store_wait_s)
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes,
@@ -225,7 +226,7 @@ def create_app(engine: Engine, settings: ServiceSettings | None = None, *,
         binary tensors named ``requests[i].…``."""
         return await batch_run(request)
 
-    app.include_router(registry_router(engine.store, auth, settings.max_upload_bytes))
+    app.include_router(registry_router(engine.store, settings.max_upload_bytes))
     app.include_router(__import__("service.ui", fromlist=["console_router"]).console_router(engine, auth))
 
     @app.get("/healthz", summary="Liveness", responses={503: {"description": "Draining"}})

@@ -10,15 +10,15 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import Iterator
-from typing import Any
+from collections.abc import Callable, Iterator
+from typing import Annotated, Any
 
 import orjson
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 
-from policy_store.entities import PolicyVersion, jsonable
+from policy_store.entities import PolicyVersion, Token, jsonable
 from policy_store.errors import StoreError
 from policy_store.store import PolicyStore
 from service.auth import Authenticator
@@ -51,25 +51,40 @@ def _actor(token: Any) -> str:
     return f"token:{token.name}" if token is not None else "anonymous"
 
 
-def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: int) -> APIRouter:
-    """The routes, bound to one store and authenticator."""
+def _scoped(scope: str) -> Callable[[Request], Token | None]:
+    """A dependency: the request's bearer token, checked for ``scope`` by the app's
+    authenticator (``app.state.auth``): 401/403 problem details before the route runs; None when
+    the scope needs no token."""
+
+    def token(request: Request) -> Token | None:
+        auth: Authenticator = request.app.state.auth
+        return auth.require(request, scope)
+
+    return token
+
+
+Read = Annotated[Token | None, Depends(_scoped("read"))]
+Write = Annotated[Token | None, Depends(_scoped("write"))]
+Admin = Annotated[Token | None, Depends(_scoped("admin"))]
+
+
+def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
+    """The routes, bound to one store; each takes its caller's token by scope (``Read``, ``Write``,
+    ``Admin``)."""
     api = APIRouter(prefix="/v1", tags=["registry"])
 
     @api.get("/environments", summary="List environments")
-    def list_environments(request: Request) -> Response:
-        auth.require(request, "read")
+    def list_environments(_token: Read) -> Response:
         with _store_call():
             return _json({"items": store.list_environments()})
 
     @api.get("/environments/{name}", summary="One environment")
-    def get_environment(request: Request, name: str) -> Response:
-        auth.require(request, "read")
+    def get_environment(_token: Read, name: str) -> Response:
         with _store_call("name"):
             return _json(store.get_environment(name))
 
     @api.post("/environments", summary="Declare an environment (admin)", status_code=201)
-    async def register_environment(request: Request) -> Response:
-        token = auth.require(request, "admin")
+    async def register_environment(request: Request, token: Admin) -> Response:
         body = await _json_body(request)
         with _store_call():
             env = store.register_environment(
@@ -78,18 +93,16 @@ def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: i
         return _json(env, 201)
 
     @api.get("/policies", summary="List policies")
-    def list_policies(request: Request, env: str | None = None, kind: str | None = None) -> Response:
-        auth.require(request, "read")
+    def list_policies(_token: Read, env: str | None = None, kind: str | None = None) -> Response:
         with _store_call():
             return _json({"items": [p.name for p in store.list_policies(env=env, kind=kind)]})
 
     @api.get("/versions", summary="List versions, filtered and paginated")
     def list_versions(
-        request: Request, env: str | None = None, kind: str | None = None, goal: str | None = None,
+        _token: Read, env: str | None = None, kind: str | None = None, goal: str | None = None,
         registered_by: str | None = None, include_deprecated: bool = True,
         limit: int = Query(50, ge=1, le=1000), page_token: str | None = None,
     ) -> Response:
-        auth.require(request, "read")
         with _store_call():
             page = store.list_versions(env=env, kind=kind, goal=goal, registered_by=registered_by,
                                        include_deprecated=include_deprecated, limit=limit,
@@ -97,8 +110,7 @@ def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: i
         return _json({"items": [version_json(v) for v in page.items], "next_token": page.next_token})
 
     @api.get("/versions/{ref:path}/artifact", summary="Download a version's safetensors weights")
-    def download(request: Request, ref: str) -> Response:
-        auth.require(request, "read")
+    def download(_token: Read, ref: str) -> Response:
         with _store_call("ref"):
             version = store.get_version(ref)
             data = store.artifacts.get(version.digest)
@@ -107,22 +119,19 @@ def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: i
             "content-disposition": f'attachment; filename="{version.ref.replace("/", "_")}.safetensors"'})
 
     @api.post("/versions/{ref:path}/deprecate", summary="Deprecate a version (write)")
-    async def deprecate(request: Request, ref: str) -> Response:
-        token = auth.require(request, "write")
+    async def deprecate(request: Request, token: Write, ref: str) -> Response:
         body = await _json_body(request, allow_empty=True)
         with _store_call("ref"):
             return _json(version_json(store.deprecate(ref, actor=_actor(token),
                                                       reason=str(body.get("reason", "")))))
 
     @api.get("/versions/{ref:path}", summary="One version: metadata, metrics, lineage, digest")
-    def get_version(request: Request, ref: str) -> Response:
-        auth.require(request, "read")
+    def get_version(_token: Read, ref: str) -> Response:
         with _store_call("ref"):
             return _json(version_json(store.get_version(ref)))
 
     @api.post("/versions", summary="Upload a new version (write; multipart)", status_code=201)
-    async def upload(request: Request) -> Response:
-        token = auth.require(request, "write")
+    async def upload(request: Request, token: Write) -> Response:
         declared = request.headers.get("content-length")
         if declared is None or not declared.isdigit():
             raise InvalidRequestError("an upload needs a Content-Length", "weights")
@@ -151,23 +160,20 @@ def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: i
         return _json(version_json(version), 201)
 
     @api.get("/policies/{policy:path}/aliases", summary="A policy's aliases")
-    def list_aliases(request: Request, policy: str) -> Response:
-        auth.require(request, "read")
+    def list_aliases(_token: Read, policy: str) -> Response:
         with _store_call("policy"):
             return _json({"items": store.list_aliases(policy)})
 
     @api.get("/policies/{policy:path}/aliases/{alias}/history", summary="Every move of an alias")
-    def alias_history(request: Request, policy: str, alias: str,
+    def alias_history(_token: Read, policy: str, alias: str,
                       limit: int = Query(100, ge=1, le=1000), page_token: str | None = None) -> Response:
-        auth.require(request, "read")
         with _store_call("policy"):
             page = store.audit(subject_prefix=f"{policy}:{alias}", limit=limit, page_token=page_token)
         items = [e for e in page.items if e.subject == f"{policy}:{alias}"]
         return _json({"items": items, "next_token": page.next_token})
 
     @api.put("/policies/{policy:path}/aliases/{alias}", summary="Set or move an alias (write; CAS)")
-    async def set_alias(request: Request, policy: str, alias: str) -> Response:
-        token = auth.require(request, "write")
+    async def set_alias(request: Request, token: Write, policy: str, alias: str) -> Response:
         body = await _json_body(request)
         version, expected = body.get("version"), body.get("expected_version")
         if isinstance(version, bool) or not isinstance(version, int):
@@ -181,33 +187,29 @@ def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: i
 
     @api.delete("/policies/{policy:path}/aliases/{alias}", summary="Delete an alias (write; CAS)",
                 status_code=204)
-    def delete_alias(request: Request, policy: str, alias: str,
+    def delete_alias(token: Write, policy: str, alias: str,
                      expected_version: int | None = None) -> Response:
-        token = auth.require(request, "write")
         with _store_call("alias"):
             store.delete_alias(policy, alias, actor=_actor(token), expected_version=expected_version)
         return Response(status_code=204)
 
     @api.get("/audit", summary="The audit trail, filtered")
-    def audit(request: Request, subject: str | None = None, action: str | None = None,
+    def audit(_token: Read, subject: str | None = None, action: str | None = None,
               actor: str | None = None, limit: int = Query(100, ge=1, le=1000),
               page_token: str | None = None) -> Response:
-        auth.require(request, "read")
         with _store_call():
             page = store.audit(subject_prefix=subject, action=action, actor=actor, limit=limit,
                                page_token=page_token)
         return _json({"items": page.items, "next_token": page.next_token})
 
     @api.get("/tokens", summary="List tokens (admin; never their secrets)")
-    def list_tokens(request: Request) -> Response:
-        auth.require(request, "admin")
+    def list_tokens(_token: Admin) -> Response:
         with _store_call():
             return _json({"items": store.list_tokens()})
 
     @api.post("/tokens", summary="Create a token (admin); the secret is in this answer only",
               status_code=201)
-    async def create_token(request: Request) -> Response:
-        token = auth.require(request, "admin")
+    async def create_token(request: Request, token: Admin) -> Response:
         body = await _json_body(request)
         scopes = body.get("scopes")
         if not isinstance(scopes, list):
@@ -217,8 +219,7 @@ def registry_router(store: PolicyStore, auth: Authenticator, max_upload_bytes: i
         return _json({"token": secret, **jsonable(created)}, 201)
 
     @api.delete("/tokens/{name}", summary="Revoke a token (admin)", status_code=204)
-    def revoke_token(request: Request, name: str) -> Response:
-        token = auth.require(request, "admin")
+    def revoke_token(token: Admin, name: str) -> Response:
         with _store_call("name"):
             store.revoke_token(name, actor=_actor(token))
         return Response(status_code=204)
