@@ -23,6 +23,18 @@ from policy_store.errors import StoreError
 from policy_store.store import PolicyStore
 from service.auth import Authenticator
 from service.errors import InvalidRequestError, PayloadTooLargeError, from_store_error
+from service.rest.registry_models import (
+    AliasesOut,
+    AliasOut,
+    AuditPageOut,
+    EnvironmentOut,
+    EnvironmentsOut,
+    PoliciesOut,
+    TokenCreatedOut,
+    TokensOut,
+    VersionOut,
+    VersionsPageOut,
+)
 
 UPLOAD_FIELDS = {"env", "kind", "goal", "weights", "spec", "metadata", "trained_against", "alias",
                  "idempotent", "expected_sha256"}
@@ -73,17 +85,18 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
     ``Admin``)."""
     api = APIRouter(prefix="/v1", tags=["registry"])
 
-    @api.get("/environments", summary="List environments")
+    @api.get("/environments", summary="List environments", response_model=EnvironmentsOut)
     def list_environments(_token: Read) -> Response:
         with _store_call():
             return _json({"items": store.list_environments()})
 
-    @api.get("/environments/{name}", summary="One environment")
+    @api.get("/environments/{name}", summary="One environment", response_model=EnvironmentOut)
     def get_environment(_token: Read, name: str) -> Response:
         with _store_call("name"):
             return _json(store.get_environment(name))
 
-    @api.post("/environments", summary="Declare an environment (admin)", status_code=201)
+    @api.post("/environments", summary="Declare an environment (admin)", status_code=201,
+              response_model=EnvironmentOut)
     async def register_environment(request: Request, token: Admin) -> Response:
         body = await _json_body(request)
         with _store_call():
@@ -92,12 +105,12 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
                 body.get("goals", []), body.get("options", {}), actor=_actor(token))
         return _json(env, 201)
 
-    @api.get("/policies", summary="List policies")
+    @api.get("/policies", summary="List policies", response_model=PoliciesOut)
     def list_policies(_token: Read, env: str | None = None, kind: str | None = None) -> Response:
         with _store_call():
             return _json({"items": [p.name for p in store.list_policies(env=env, kind=kind)]})
 
-    @api.get("/versions", summary="List versions, filtered and paginated")
+    @api.get("/versions", summary="List versions, filtered and paginated", response_model=VersionsPageOut)
     def list_versions(
         _token: Read, env: str | None = None, kind: str | None = None, goal: str | None = None,
         registered_by: str | None = None, include_deprecated: bool = True,
@@ -118,19 +131,22 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
             "etag": f'"{version.digest}"', "x-coexist-sha256": version.digest,
             "content-disposition": f'attachment; filename="{version.ref.replace("/", "_")}.safetensors"'})
 
-    @api.post("/versions/{ref:path}/deprecate", summary="Deprecate a version (write)")
+    @api.post("/versions/{ref:path}/deprecate", summary="Deprecate a version (write)",
+              response_model=VersionOut)
     async def deprecate(request: Request, token: Write, ref: str) -> Response:
         body = await _json_body(request, allow_empty=True)
         with _store_call("ref"):
             return _json(version_json(store.deprecate(ref, actor=_actor(token),
                                                       reason=str(body.get("reason", "")))))
 
-    @api.get("/versions/{ref:path}", summary="One version: metadata, metrics, lineage, digest")
+    @api.get("/versions/{ref:path}", summary="One version: metadata, metrics, lineage, digest",
+             response_model=VersionOut)
     def get_version(_token: Read, ref: str) -> Response:
         with _store_call("ref"):
             return _json(version_json(store.get_version(ref)))
 
-    @api.post("/versions", summary="Upload a new version (write; multipart)", status_code=201)
+    @api.post("/versions", summary="Upload a new version (write; multipart)", status_code=201,
+              response_model=VersionOut)
     async def upload(request: Request, token: Write) -> Response:
         declared = request.headers.get("content-length")
         if declared is None or not declared.isdigit():
@@ -159,12 +175,13 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
                 idempotent=str(form.get("idempotent", "")).lower() in ("1", "true", "yes"))
         return _json(version_json(version), 201)
 
-    @api.get("/policies/{policy:path}/aliases", summary="A policy's aliases")
+    @api.get("/policies/{policy:path}/aliases", summary="A policy's aliases", response_model=AliasesOut)
     def list_aliases(_token: Read, policy: str) -> Response:
         with _store_call("policy"):
             return _json({"items": store.list_aliases(policy)})
 
-    @api.get("/policies/{policy:path}/aliases/{alias}/history", summary="Every move of an alias")
+    @api.get("/policies/{policy:path}/aliases/{alias}/history", summary="Every move of an alias",
+             response_model=AuditPageOut)
     def alias_history(_token: Read, policy: str, alias: str,
                       limit: int = Query(100, ge=1, le=1000), page_token: str | None = None) -> Response:
         with _store_call("policy"):
@@ -172,7 +189,8 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
         items = [e for e in page.items if e.subject == f"{policy}:{alias}"]
         return _json({"items": items, "next_token": page.next_token})
 
-    @api.put("/policies/{policy:path}/aliases/{alias}", summary="Set or move an alias (write; CAS)")
+    @api.put("/policies/{policy:path}/aliases/{alias}", summary="Set or move an alias (write; CAS)",
+             response_model=AliasOut)
     async def set_alias(request: Request, token: Write, policy: str, alias: str) -> Response:
         body = await _json_body(request)
         version, expected = body.get("version"), body.get("expected_version")
@@ -193,7 +211,7 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
             store.delete_alias(policy, alias, actor=_actor(token), expected_version=expected_version)
         return Response(status_code=204)
 
-    @api.get("/audit", summary="The audit trail, filtered")
+    @api.get("/audit", summary="The audit trail, filtered", response_model=AuditPageOut)
     def audit(_token: Read, subject: str | None = None, action: str | None = None,
               actor: str | None = None, limit: int = Query(100, ge=1, le=1000),
               page_token: str | None = None) -> Response:
@@ -202,13 +220,13 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
                                page_token=page_token)
         return _json({"items": page.items, "next_token": page.next_token})
 
-    @api.get("/tokens", summary="List tokens (admin; never their secrets)")
+    @api.get("/tokens", summary="List tokens (admin; never their secrets)", response_model=TokensOut)
     def list_tokens(_token: Admin) -> Response:
         with _store_call():
             return _json({"items": store.list_tokens()})
 
     @api.post("/tokens", summary="Create a token (admin); the secret is in this answer only",
-              status_code=201)
+              status_code=201, response_model=TokenCreatedOut)
     async def create_token(request: Request, token: Admin) -> Response:
         body = await _json_body(request)
         scopes = body.get("scopes")

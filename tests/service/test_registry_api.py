@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import pickle
+import re
 import threading
 from collections.abc import Iterator
 from typing import Any
@@ -15,7 +16,7 @@ from fastapi.testclient import TestClient
 
 from policy_store.store import PolicyStore
 from service.engine import Engine
-from service.rest import create_app
+from service.rest import create_app, registry_models
 from tests.policy_store.helpers import TOY_ENV, toy_spec, toy_weights
 
 ACT = {"env": "toy", "goal": "red", "observation": [0.1] * 18, "sample": False}
@@ -83,6 +84,36 @@ def test_each_route_and_scope(api: tuple[TestClient, dict[str, str]], method: st
     assert r.status_code == 403 and f"lacks the {scope!r} scope" in r.json()["detail"]
     r = call(_h(tokens[scope]))
     assert r.status_code == ok, r.text
+    # The answer has exactly the shape the route's response model declares in the OpenAPI (its
+    # models forbid unknown keys); every registry route that answers JSON declares one.
+    model = _response_model(client, method, path, ok)
+    if path.startswith("/v1/act") or ok == 204 or path.endswith("/artifact"):
+        assert model is None
+    else:
+        assert model is not None, f"{method} {path} declares no response model"
+        model.model_validate(r.json())
+
+
+def _response_model(client: TestClient, method: str, path: str, status: int) -> Any:
+    """The registry response model the OpenAPI names for ``method path``'s ``status`` answer."""
+    concrete = path.split("?")[0]
+    paths = client.get("/openapi.json").json()["paths"]
+    templates = [t for t in paths if method.lower() in paths[t]
+                 and re.fullmatch(re.sub(r"\\{[^}]+\\}", ".+", re.escape(t)), concrete)]
+    assert templates, f"no route for {method} {path}"
+    template = max(templates, key=lambda t: len(re.sub(r"{[^}]+}", "", t)))  # the most literal
+    answer = paths[template][method.lower()]["responses"].get(str(status), {})
+    ref = answer.get("content", {}).get("application/json", {}).get("schema", {}).get("$ref")
+    return getattr(registry_models, ref.rsplit("/", 1)[1], None) if ref else None
+
+
+def test_the_registry_openapi_is_typed(api: tuple[TestClient, dict[str, str]]) -> None:
+    client, _ = api
+    paths = client.get("/openapi.json").json()["paths"]
+    version = paths["/v1/versions/{ref}"]["get"]["responses"]["200"]["content"]["application/json"]
+    assert version["schema"] == {"$ref": "#/components/schemas/VersionOut"}
+    listing = paths["/v1/versions"]["get"]["responses"]["200"]["content"]["application/json"]
+    assert listing["schema"] == {"$ref": "#/components/schemas/VersionsPageOut"}
 
 
 def test_upload_inspect_download_and_idempotency(api: tuple[TestClient, dict[str, str]],
