@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 
 from policy_store import errors as store_errors
 
@@ -104,6 +106,16 @@ class UnavailableError(ServiceError):
     status = 503
     grpc_code = "UNAVAILABLE"
     title = "Unavailable"
+
+
+@contextlib.contextmanager
+def store_call(field: str | None = None) -> Iterator[None]:
+    """Around a store call made for a request: its store errors raised as the service's
+    (:func:`from_store_error`), naming ``field``. The registry routes and the console use it."""
+    try:
+        yield
+    except store_errors.StoreError as exc:
+        raise from_store_error(exc, field) from None
 
 
 def from_store_error(exc: store_errors.StoreError, field: str | None = None, *,

@@ -7,10 +7,9 @@ calls the store, and encodes; the store's domain errors map once to HTTP statuse
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Annotated, Any
 
 import orjson
@@ -19,10 +18,9 @@ from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 
 from policy_store.entities import PolicyVersion, Token, jsonable
-from policy_store.errors import StoreError
 from policy_store.store import PolicyStore
 from service.auth import Authenticator
-from service.errors import InvalidRequestError, PayloadTooLargeError, from_store_error
+from service.errors import InvalidRequestError, PayloadTooLargeError, store_call
 from service.rest.registry_models import (
     AliasesOut,
     AliasOut,
@@ -49,14 +47,6 @@ def version_json(v: PolicyVersion) -> dict[str, Any]:
     out: dict[str, Any] = jsonable(v)
     out["ref"], out["policy"] = v.ref, v.policy.name
     return out
-
-
-@contextlib.contextmanager
-def _store_call(field: str | None = None) -> Iterator[None]:
-    try:
-        yield
-    except StoreError as exc:
-        raise from_store_error(exc, field) from None
 
 
 def _actor(token: Any) -> str:
@@ -87,19 +77,19 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
 
     @api.get("/environments", summary="List environments", response_model=EnvironmentsOut)
     def list_environments(_token: Read) -> Response:
-        with _store_call():
+        with store_call():
             return _json({"items": store.list_environments()})
 
     @api.get("/environments/{name}", summary="One environment", response_model=EnvironmentOut)
     def get_environment(_token: Read, name: str) -> Response:
-        with _store_call("name"):
+        with store_call("name"):
             return _json(store.get_environment(name))
 
     @api.post("/environments", summary="Declare an environment (admin)", status_code=201,
               response_model=EnvironmentOut)
     async def register_environment(request: Request, token: Admin) -> Response:
         body = await _json_body(request)
-        with _store_call():
+        with store_call():
             env = store.register_environment(
                 body.get("name", ""), body.get("observation_shapes", {}), body.get("action_count", 0),
                 body.get("goals", []), body.get("options", {}), actor=_actor(token))
@@ -107,7 +97,7 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
 
     @api.get("/policies", summary="List policies", response_model=PoliciesOut)
     def list_policies(_token: Read, env: str | None = None, kind: str | None = None) -> Response:
-        with _store_call():
+        with store_call():
             return _json({"items": [p.name for p in store.list_policies(env=env, kind=kind)]})
 
     @api.get("/versions", summary="List versions, filtered and paginated", response_model=VersionsPageOut)
@@ -116,7 +106,7 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
         registered_by: str | None = None, include_deprecated: bool = True,
         limit: int = Query(50, ge=1, le=1000), page_token: str | None = None,
     ) -> Response:
-        with _store_call():
+        with store_call():
             page = store.list_versions(env=env, kind=kind, goal=goal, registered_by=registered_by,
                                        include_deprecated=include_deprecated, limit=limit,
                                        page_token=page_token)
@@ -124,7 +114,7 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
 
     @api.get("/versions/{ref:path}/artifact", summary="Download a version's safetensors weights")
     def download(_token: Read, ref: str) -> Response:
-        with _store_call("ref"):
+        with store_call("ref"):
             version = store.get_version(ref)
             data = store.artifacts.get(version.digest)
         return Response(data, media_type="application/octet-stream", headers={
@@ -135,14 +125,14 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
               response_model=VersionOut)
     async def deprecate(request: Request, token: Write, ref: str) -> Response:
         body = await _json_body(request, allow_empty=True)
-        with _store_call("ref"):
+        with store_call("ref"):
             return _json(version_json(store.deprecate(ref, actor=_actor(token),
                                                       reason=str(body.get("reason", "")))))
 
     @api.get("/versions/{ref:path}", summary="One version: metadata, metrics, lineage, digest",
              response_model=VersionOut)
     def get_version(_token: Read, ref: str) -> Response:
-        with _store_call("ref"):
+        with store_call("ref"):
             return _json(version_json(store.get_version(ref)))
 
     @api.post("/versions", summary="Upload a new version (write; multipart)", status_code=201,
@@ -166,7 +156,7 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
         if isinstance(expected, str) and expected and hashlib.sha256(weights).hexdigest() != expected.lower():
             raise InvalidRequestError("the weights' SHA-256 differs from expected_sha256: the upload "
                                       "was damaged or is not the file meant", "expected_sha256")
-        with _store_call():
+        with store_call():
             version = store.register(
                 str(form.get("env", "")), str(form.get("kind", "")), str(form.get("goal", "")),
                 weights, spec, actor=_actor(token), metadata=metadata,
@@ -177,14 +167,14 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
 
     @api.get("/policies/{policy:path}/aliases", summary="A policy's aliases", response_model=AliasesOut)
     def list_aliases(_token: Read, policy: str) -> Response:
-        with _store_call("policy"):
+        with store_call("policy"):
             return _json({"items": store.list_aliases(policy)})
 
     @api.get("/policies/{policy:path}/aliases/{alias}/history", summary="Every move of an alias",
              response_model=AuditPageOut)
     def alias_history(_token: Read, policy: str, alias: str,
                       limit: int = Query(100, ge=1, le=1000), page_token: str | None = None) -> Response:
-        with _store_call("policy"):
+        with store_call("policy"):
             page = store.audit(subject_prefix=f"{policy}:{alias}", limit=limit, page_token=page_token)
         items = [e for e in page.items if e.subject == f"{policy}:{alias}"]
         return _json({"items": items, "next_token": page.next_token})
@@ -199,7 +189,7 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
         if expected is not None and (isinstance(expected, bool) or not isinstance(expected, int)):
             raise InvalidRequestError("expected_version must be a version number (0: absent)",
                                       "expected_version")
-        with _store_call("version"):
+        with store_call("version"):
             return _json(store.set_alias(policy, alias, version, actor=_actor(token),
                                          expected_version=expected))
 
@@ -207,7 +197,7 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
                 status_code=204)
     def delete_alias(token: Write, policy: str, alias: str,
                      expected_version: int | None = None) -> Response:
-        with _store_call("alias"):
+        with store_call("alias"):
             store.delete_alias(policy, alias, actor=_actor(token), expected_version=expected_version)
         return Response(status_code=204)
 
@@ -215,14 +205,14 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
     def audit(_token: Read, subject: str | None = None, action: str | None = None,
               actor: str | None = None, limit: int = Query(100, ge=1, le=1000),
               page_token: str | None = None) -> Response:
-        with _store_call():
+        with store_call():
             page = store.audit(subject_prefix=subject, action=action, actor=actor, limit=limit,
                                page_token=page_token)
         return _json({"items": page.items, "next_token": page.next_token})
 
     @api.get("/tokens", summary="List tokens (admin; never their secrets)", response_model=TokensOut)
     def list_tokens(_token: Admin) -> Response:
-        with _store_call():
+        with store_call():
             return _json({"items": store.list_tokens()})
 
     @api.post("/tokens", summary="Create a token (admin); the secret is in this answer only",
@@ -232,13 +222,13 @@ def registry_router(store: PolicyStore, max_upload_bytes: int) -> APIRouter:
         scopes = body.get("scopes")
         if not isinstance(scopes, list):
             raise InvalidRequestError("scopes must be a list", "scopes")
-        with _store_call():
+        with store_call():
             created, secret = store.create_token(str(body.get("name", "")), scopes, actor=_actor(token))
         return _json({"token": secret, **jsonable(created)}, 201)
 
     @api.delete("/tokens/{name}", summary="Revoke a token (admin)", status_code=204)
     def revoke_token(token: Admin, name: str) -> Response:
-        with _store_call("name"):
+        with store_call("name"):
             store.revoke_token(name, actor=_actor(token))
         return Response(status_code=204)
 

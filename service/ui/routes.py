@@ -13,7 +13,7 @@ import contextlib
 import hashlib
 import hmac
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from service.errors import (
     ServiceError,
     UnauthorizedError,
     from_store_error,
+    store_call,
 )
 from service.ui import assets, charts, reports
 from service.ui.episodes import METHODS, LiveEpisodes
@@ -57,15 +58,6 @@ class ConsoleSettings(BaseSettings):
 
 def _html(body: str, status: int = 200) -> HTMLResponse:
     return HTMLResponse(body, status_code=status, headers={"cache-control": "no-store"})
-
-
-@contextlib.contextmanager
-def _store_errors(field: str | None = None) -> Iterator[None]:
-    """Store errors as the service's, naming ``field`` (so pages show them as 4xx, like the API)."""
-    try:
-        yield
-    except StoreError as exc:
-        raise from_store_error(exc, field) from None
 
 
 def _csrf(secret: str) -> str:
@@ -211,7 +203,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
     @ui.get("/policies")
     def policies(request: Request, env: str | None = None, kind: str | None = None) -> HTMLResponse:
         def build(_: Session) -> str:
-            with _store_errors("kind"):
+            with store_call("kind"):
                 pids = store.list_policies(env=env or None, kind=kind or None)
             versions: dict[str, list[PolicyVersion]] = {}
             for v in all_versions(env or None):
@@ -244,7 +236,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
     @ui.get("/policy/{name:path}")
     def policy(request: Request, name: str, moved: str | None = None) -> HTMLResponse:
         def build(session: Session) -> str:
-            with _store_errors("policy"):
+            with store_call("policy"):
                 pid = parse_policy_id(name)
                 aliases = store.list_aliases(pid)
             mine = sorted((v for v in all_versions(pid.env) if v.policy == pid), key=lambda v: -v.number)
@@ -279,7 +271,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
     @ui.get("/version/{ref:path}")
     def version(request: Request, ref: str) -> HTMLResponse:
         def build(_: Session) -> str:
-            with _store_errors("ref"):
+            with store_call("ref"):
                 v = store.get_version(ref)
             facts = table(["", ""], [
                 ["policy", link(url("policy", v.policy.name), v.policy.name)],
@@ -307,7 +299,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
     def artifact(request: Request, ref: str) -> Response:
         """A version's weights, for a signed-in browser (the API's download needs a header)."""
         Session(request, auth).require("read")
-        with _store_errors("ref"):
+        with store_call("ref"):
             v = store.get_version(ref)
             data = store.artifacts.get(v.digest)
         return Response(data, media_type="application/octet-stream", headers={
@@ -320,7 +312,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
     def confirm_move(request: Request, name: str, alias: str = "", version: str = "") -> HTMLResponse:
         def build(session: Session) -> str:
             target = _version_number(version)
-            with _store_errors("alias"):
+            with store_call("alias"):
                 pid = parse_policy_id(name)
                 if not alias:
                     raise InvalidRequestError("name the alias to move", "alias")
@@ -353,7 +345,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
                                      "csrf")
             target = _version_number(fields["version"])
             expected = _version_number(fields["expected_version"], allow_zero=True, field="expected_version")
-            with _store_errors("version"):
+            with store_call("version"):
                 moved_alias = store.set_alias(name, fields["alias"], target, actor=session.actor,
                                               expected_version=expected)
             moved.append(f"moved {moved_alias.name} to @{moved_alias.version}")
@@ -403,7 +395,7 @@ def console_router(engine: Engine, auth: Authenticator, settings: ConsoleSetting
               limit: str = "100") -> HTMLResponse:
         def build(_: Session) -> str:
             size = _version_number(limit, field="limit")
-            with _store_errors():
+            with store_call():
                 events = store.audit(subject_prefix=subject or None, action=action or None,
                                      actor=actor or None, limit=size, page_token=page_token or None)
             rows = [[e(ev.id), when(ev.at), e(ev.actor), f"<code>{e(ev.action)}</code>", e(ev.subject),
