@@ -1,4 +1,4 @@
-"""GPL-Q training speed (trainer/gpl.py) on the paper's foraging (8×8, 400 steps) by team size.
+"""GPL-Q training speed (trainer/gpl/) on the paper's foraging (8×8, 400 steps) by team size.
 
 For teams of 1 to 5 agents, fixed for the measurement (nobody enters or leaves, so every step
 has that many), it records:
@@ -62,7 +62,8 @@ def _parts(agents: int, task: Any) -> dict[str, float]:
     """Milliseconds per step of the 16 parallel episodes, by part."""
     from policy_store.networks import parse_spec
     from trainer.fast import PolicyActor
-    from trainer.gpl import GPLNetwork, OpenForaging, _update, _Window, gpl_spec, joint_q, teammate_actions
+    from trainer.gpl import GPLNetwork, OpenForaging, gpl_spec, joint_q, teammate_actions
+    from trainer.gpl.learn import _update, _Window
 
     config = _config(agents)
     p = config.parallel_envs

@@ -23,7 +23,7 @@ class PolicyKind(StrEnum):
     GOAL_INFERENCE = "goal_inference"
     JOINT = "joint"
     GPL = "gpl"
-    """The GPL baseline (graph-based policy learning, ``trainer/gpl.py``): one network, any team."""
+    """The GPL baseline (graph-based policy learning, ``trainer/gpl/``): one network, any team."""
 
     @classmethod
     def parse(cls, value: str) -> PolicyKind:

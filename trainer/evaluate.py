@@ -10,7 +10,7 @@ run their own task policies (from the store, sampled, seeded). Methods:
 - ``task`` — the task policy alone (no regard for the others);
 - ``perfect_gi`` — entropy blending told the others' true goals;
 - ``joint`` — the joint-reward learner for that exact goal combination (``env/joint/a+b+...``);
-- ``gpl`` — the GPL baseline (``env/gpl/<focal goal>``, ``trainer/gpl.py``), acting greedily in
+- ``gpl`` — the GPL baseline (``env/gpl/<focal goal>``, ``trainer/gpl/``), acting greedily in
   this process from the task views of every agent present, one LSTM state per agent and episode.
 
 Metrics per episode: completion of the focal agent and of the others, the focal agent's and the
@@ -49,7 +49,7 @@ from trainer.fast import FastNetwork, PolicyActor
 METHODS = ("entropy", "equal", "task", "perfect_gi", "joint")
 """The blending framework and its baselines: what runs when no methods are named."""
 KNOWN_METHODS = (*METHODS, "gpl")
-"""Everything ``methods`` may name; ``gpl`` (trainer/gpl.py) only on request."""
+"""Everything ``methods`` may name; ``gpl`` (trainer/gpl/) only on request."""
 FOCAL = "agent_0"
 TIME_BINS = 10
 _MODES = {"entropy": "entropy", "equal": "equal", "task": "task", "perfect_gi": "entropy"}

@@ -1,4 +1,4 @@
-"""GPL-Q (trainer/gpl.py): the coordination graph's arithmetic, open teams, learning, storage."""
+"""GPL-Q (trainer/gpl/): the coordination graph's arithmetic, open teams, learning, storage."""
 
 from __future__ import annotations
 
