@@ -37,16 +37,18 @@ CASES = (("cooking", 3, True), ("particle", 4, False), ("foraging", 4, True))
 REPEAT = 300
 
 
-def _same(a: Any, b: Any) -> bool:
-    def arrays(req: Any) -> list[np.ndarray]:
-        out = [np.asarray(req.observation, dtype=np.float32)]
-        for o in req.others:
-            out.append(np.asarray(o.observation, dtype=np.float32))
-            if o.history is not None:
-                out.append(np.asarray(o.history, dtype=np.float32))
-        return out
+def _arrays(req: Any) -> list[np.ndarray]:
+    """Every observation and history of a request as float32 arrays (what the engine makes)."""
+    out = [np.asarray(req.observation, dtype=np.float32)]
+    for o in req.others:
+        out.append(np.asarray(o.observation, dtype=np.float32))
+        if o.history is not None:
+            out.append(np.asarray(o.history, dtype=np.float32))
+    return out
 
-    return all(np.array_equal(x, y) for x, y in zip(arrays(a), arrays(b), strict=True))
+
+def _same(a: Any, b: Any) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(_arrays(a), _arrays(b), strict=True))
 
 
 def _pydantic(body: bytes) -> Any:
@@ -54,13 +56,7 @@ def _pydantic(body: bytes) -> Any:
 
 
 def _pydantic_arrays(body: bytes) -> list[np.ndarray]:
-    req = _pydantic(body)
-    out = [np.asarray(req.observation, dtype=np.float32)]
-    for o in req.others:
-        out.append(np.asarray(o.observation, dtype=np.float32))
-        if o.history is not None:
-            out.append(np.asarray(o.history, dtype=np.float32))
-    return out
+    return _arrays(_pydantic(body))
 
 
 def main() -> None:
