@@ -32,7 +32,7 @@ import numpy as np
 from policy_store.networks import parse_spec
 from policy_store.store import PolicyStore
 from trainer.envs.foraging import ACTIONS, ForagingEnv
-from trainer.evaluate import SEED_ALIAS, STAGE_OPTIONS, alias_training_seeds
+from trainer.evaluate import SEED_ALIAS, alias_training_seeds, version_world
 from trainer.fast import FastNetwork, sample_action
 from trainer.plan import code_revision
 from trainer.stats import mean_ci, welch
@@ -94,8 +94,7 @@ def measure(store: PolicyStore, episodes: int, plan: str | None) -> dict[str, An
     t0 = time.perf_counter()
     for s in seeds:
         loaded = store.load(f"{TASK}:{SEED_ALIAS.format(s)}")
-        trained = {k: v for k, v in (loaded.version.metadata.get("env_options") or {}).items()
-                   if k not in STAGE_OPTIONS}
+        trained = version_world(loaded.version)
         if options is not None and trained != options:
             raise SystemExit(f"seed {s} was trained in another world: {trained} against {options}")
         options = trained

@@ -33,7 +33,7 @@ import numpy as np
 from policy_store.errors import StoreError
 from policy_store.networks import parse_spec
 from policy_store.store import PolicyStore
-from trainer.evaluate import SEED_ALIAS, STAGE_OPTIONS
+from trainer.evaluate import SEED_ALIAS, version_world
 from trainer.fast import FastNetwork
 from trainer.gpl import GPLConfig, load_network, open_episodes
 from trainer.stats import mean_ci, welch
@@ -102,7 +102,7 @@ def measure(store: PolicyStore, episodes: int, reuse: dict[str, Any] | None = No
         network = load_network(gpl.version.spec, gpl.tensors)
         meta = gpl.version.metadata
         config = GPLConfig.from_dict(meta["hyperparameters"])
-        world = {k: v for k, v in (meta.get("env_options") or {}).items() if k not in STAGE_OPTIONS}
+        world = version_world(gpl.version)
         row: dict[str, Any] = {"version": str(gpl.version.ref), "teammates": str(task_loaded.version.ref),
                                "env_options": world,
                                "training_cost": meta.get("training_cost"),

@@ -78,6 +78,13 @@ STAGE_OPTIONS = frozenset({"n_agents", "goals", "scenario"})
 rather than what world it is played in: a scenario sets them itself, whatever training used."""
 
 
+def version_world(version: PolicyVersion) -> dict[str, Any]:
+    """The env options ``version`` was trained with (``metadata.env_options``), less the
+    :data:`STAGE_OPTIONS` a scenario sets itself: the world it plays in."""
+    options = version.metadata.get("env_options")
+    return {k: v for k, v in (options if isinstance(options, dict) else {}).items() if k not in STAGE_OPTIONS}
+
+
 def trained_options(store: PolicyStore, env: str, goals: Sequence[str], alias: str = "production",
                     given: dict[str, Any] | None = None) -> dict[str, Any]:
     """``given`` env options, completed with the world the task policies of ``goals`` were trained in.
@@ -95,9 +102,7 @@ def trained_options(store: PolicyStore, env: str, goals: Sequence[str], alias: s
             version = store.resolve(f"{env}/task/{goal}", alias)
         except StoreError:  # missing or deprecated: reported where it is loaded
             continue
-        options = version.metadata.get("env_options")
-        seen[str(version.ref)] = {k: v for k, v in (options if isinstance(options, dict) else {}).items()
-                                  if k not in STAGE_OPTIONS}
+        seen[str(version.ref)] = version_world(version)
     world: dict[str, Any] = {}
     for key in sorted({k for options in seen.values() for k in options} - set(given)):
         values = {ref: options.get(key) for ref, options in seen.items()}
