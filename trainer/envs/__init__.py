@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import importlib
 import os
-from functools import lru_cache
+from functools import cache, lru_cache
 from importlib import metadata
 from typing import Any
 
@@ -51,6 +51,7 @@ def _installed() -> dict[str, dict[str, str]]:
 def refresh() -> None:
     """Forget the entry points read so far (after installing a plugin in this process)."""
     _installed.cache_clear()
+    _coexistence_options.cache_clear()
 
 
 def _carried() -> dict[str, str]:
@@ -112,7 +113,12 @@ def make(name: str, **options: Any) -> Any:
 
 def coexistence_options(name: str) -> dict[str, Any]:
     """The options environment ``name`` plays an episode with others in (its class's
-    ``coexistence_options``; empty for most)."""
+    ``coexistence_options``; empty for most). Read from one env built per name and process."""
+    return dict(_coexistence_options(name))
+
+
+@cache
+def _coexistence_options(name: str) -> dict[str, Any]:
     return dict(getattr(make(name), "coexistence_options", {}))
 
 
