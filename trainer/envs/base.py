@@ -75,8 +75,9 @@ class CoexistEnvMixin:
     coexistence_options: ClassVar[dict[str, Any]] = {}
     """Options an episode with other agents present is played with, unless it says otherwise
     (cooking: ``scenario = "interaction"``, each recipe's ingredients laid out across the wall);
-    evaluation, the console's live episodes and ``coexist evaluate`` read it through
-    :func:`trainer.envs.coexistence_options`."""
+    the console's live episodes and ``coexist evaluate`` read it through
+    :func:`trainer.envs.coexistence_options` (the paper's scenarios, ``trainer.results``, name
+    their options themselves)."""
 
     def spec(self) -> EnvSpec:
         """The environment's declared interface for these options."""
