@@ -143,7 +143,8 @@ def _memory_200(tmp: Path) -> dict[str, Any]:
     import multiprocessing as mp
 
     from policy_store.artifacts import encode_safetensors
-    from policy_store.networks import init_tensors, paper_spec, parameter_count, parse_spec
+    from policy_store.networks import init_tensors, parameter_count, parse_spec
+    from trainer.architecture import paper_spec
 
     store = PolicyStore.open(f"sqlite:///{tmp / 'mem.sqlite'}", str(tmp / "mem-art"), check_schema=False)
     store.upgrade()

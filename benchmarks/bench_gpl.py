@@ -39,7 +39,7 @@ def _task_policy() -> Any:
     from safetensors.numpy import load_file
 
     from policy_store.networks import parse_spec
-    from trainer.fast import FastNetwork
+    from policy_store.networks.numpy_forward import FastNetwork
 
     manifest = json.loads((ZOO / "manifest.json").read_text())
     v = next(v for v in manifest["versions"] if v["env"] == "foraging" and v["kind"] == "task")
@@ -61,7 +61,7 @@ def _median_ms(fn: Any, repeat: int = PARTS_REPEAT) -> float:
 def _parts(agents: int, task: Any) -> dict[str, float]:
     """Milliseconds per step of the 16 parallel episodes, by part."""
     from policy_store.networks import parse_spec
-    from trainer.fast import PolicyActor
+    from policy_store.networks.numpy_forward import PolicyActor
     from trainer.gpl import GPLNetwork, OpenForaging, gpl_spec, joint_q, teammate_actions
     from trainer.gpl.learn import _update, _Window
 

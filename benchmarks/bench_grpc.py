@@ -34,9 +34,10 @@ BLOCK, BLOCKS, WARMUP = 100, 10, 100  # 1,000 timed calls per figure and server
 def build_store(root: Path) -> Any:
     """A migrated SQLite store: the focal task policy, 4 interaction policies, the GI model."""
     from policy_store.artifacts import encode_safetensors
-    from policy_store.networks import init_tensors, paper_spec, parse_spec
+    from policy_store.networks import init_tensors, parse_spec
     from policy_store.store import PolicyStore
     from trainer import envs
+    from trainer.architecture import paper_spec
 
     spec = envs.make("cooking").spec()
     store = PolicyStore.open(f"sqlite:///{root / 'bench.sqlite'}", str(root / "artifacts"),

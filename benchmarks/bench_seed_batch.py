@@ -29,7 +29,7 @@ import time
 from typing import Any
 
 from benchmarks.common import clocked, write_result
-from policy_store.networks import paper_spec
+from trainer.architecture import paper_spec
 from trainer.ppo import PPOConfig, train
 from trainer.views import task_view
 

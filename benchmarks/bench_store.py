@@ -25,8 +25,9 @@ from benchmarks.common import percentiles, time_each, write_result
 from policy_store import db
 from policy_store.artifacts import encode_safetensors
 from policy_store.models import PolicyRow, VersionRow
-from policy_store.networks import init_tensors, paper_spec, parameter_count, parse_spec
+from policy_store.networks import init_tensors, parameter_count, parse_spec
 from policy_store.store import PolicyStore
+from trainer.architecture import paper_spec
 
 REGISTER = 1_000
 LISTED = 10_000

@@ -37,8 +37,9 @@ import numpy as np
 
 import trainer.ppo as ppo
 from benchmarks.common import clocked, write_result
-from policy_store.networks import paper_spec, parse_spec
-from trainer.fast import FastNetwork, sample_action
+from policy_store.networks import parse_spec
+from policy_store.networks.numpy_forward import FastNetwork, sample_action
+from trainer.architecture import paper_spec
 from trainer.independent import sb3_model, sb3_schedule, task_gym
 from trainer.ppo import PPOConfig, train
 from trainer.views import task_view

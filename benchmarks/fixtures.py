@@ -8,9 +8,10 @@ from typing import Any
 import numpy as np
 
 from policy_store.artifacts import encode_safetensors
-from policy_store.networks import init_tensors, paper_spec, parse_spec
+from policy_store.networks import init_tensors, parse_spec
 from policy_store.store import PolicyStore
 from service.schema import ActRequest, OtherAgent
+from trainer.architecture import paper_spec
 
 COOKING_RIGHT_GOALS = ("bread_tomato", "bread_carrot", "bread_banana", "bread_pepper")
 

@@ -25,11 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from policy_store.networks.numpy_forward import FastNetwork
 from policy_store.store import PolicyStore
 from trainer import envs
 from trainer.calibration import CalibrationConfig, calibrate_critic
 from trainer.envs import cooking
-from trainer.fast import FastNetwork
 
 
 def handover_pairs(goal: str, seeds: range, left_goal: str = "tomato_lettuce"

@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from policy_store.networks.numpy_forward import FastNetwork, PolicyActor
 from policy_store.store import PolicyStore
 from service.blending import log_softmax, normalized_entropy
-from trainer.fast import FastNetwork, PolicyActor
 from trainer.jobs import JobSpec
 from trainer.plan import Plan, find_existing, load_plan
 from trainer.single_agent import NEUTRAL_ACTION, SingleAgentView, TaskReward

@@ -30,10 +30,11 @@ from typing import Any
 import numpy as np
 
 from policy_store.networks import parse_spec
+from policy_store.networks.numpy_forward import FastNetwork, sample_action
 from policy_store.store import PolicyStore
+from policy_store.worlds import version_world
 from trainer.envs.foraging import ACTIONS, ForagingEnv
-from trainer.evaluate import SEED_ALIAS, alias_training_seeds, version_world
-from trainer.fast import FastNetwork, sample_action
+from trainer.evaluate import SEED_ALIAS, alias_training_seeds
 from trainer.plan import code_revision
 from trainer.stats import mean_ci, welch
 

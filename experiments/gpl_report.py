@@ -32,9 +32,10 @@ import numpy as np
 
 from policy_store.errors import StoreError
 from policy_store.networks import parse_spec
+from policy_store.networks.numpy_forward import FastNetwork
 from policy_store.store import PolicyStore
-from trainer.evaluate import SEED_ALIAS, version_world
-from trainer.fast import FastNetwork
+from policy_store.worlds import version_world
+from trainer.evaluate import SEED_ALIAS
 from trainer.gpl import GPLConfig, load_network, open_episodes
 from trainer.stats import mean_ci, welch
 

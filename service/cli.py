@@ -57,8 +57,8 @@ def serve(
     from pydantic import ValidationError
 
     from policy_store.errors import StoreError
+    from policy_store.networks.backends import BackendUnavailableError, resolve_backend
     from policy_store.store import PolicyStore
-    from service.backends import BackendUnavailableError, resolve_backend
     from service.config import ServiceSettings
     from service.serve import ServeOptions
     from service.serve import serve as run

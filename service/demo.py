@@ -23,7 +23,7 @@ from typing import Any
 import click
 
 from policy_store.artifacts import encode_safetensors
-from policy_store.networks import init_tensors, paper_spec, parse_spec
+from policy_store.networks import init_tensors, parse_spec
 
 
 def demo_dir() -> Path:
@@ -59,11 +59,25 @@ def _run(*args: str, expect_fail: bool = False) -> None:
         print(f"(exit code {code}, as expected)")
 
 
-def _write_policy(kind: str, env: dict[str, object], seed: int) -> list[str]:
-    shapes: dict[str, list[int]] = env["observation_shapes"]  # type: ignore[assignment]
-    view = {"task": "task", "interaction": "interaction", "goal_inference": "goal_inference"}[kind]
-    spec = paper_spec(kind, shapes[view], action_count=int(env["action_count"]),  # type: ignore[call-overload]
-                      goal_count=len(env["goals"]))  # type: ignore[arg-type]
+def _zoo_spec(kind: str) -> dict[str, Any]:
+    """The network of the store's cooking ``kind`` policies (the zoo's): the demo registers new
+    versions with the same network, as an operator registering a retrained policy would."""
+    from policy_store.store import PolicyStore
+
+    store = PolicyStore.open()
+    try:
+        page = store.list_versions(env="cooking", kind=kind, limit=1)
+    finally:
+        store.close()
+    if not page.items:
+        raise SystemExit(f"demo: the store has no cooking {kind} policy to take the network from; "
+                         f"the zoo ({ZOO}) should bring one")
+    return page.items[0].spec
+
+
+def _write_policy(kind: str, seed: int) -> list[str]:
+    """Random weights for the zoo's cooking ``kind`` network, as the files `store register` reads."""
+    spec = _zoo_spec(kind)
     weights = demo_dir() / f"{kind}-{seed}.safetensors"
     weights.write_bytes(encode_safetensors(init_tensors(parse_spec(spec), seed)))
     spec_path = demo_dir() / f"{kind}.spec.json"
@@ -88,8 +102,8 @@ def _human_actor(env: Any) -> Any:
     import numpy as np
 
     from policy_store.errors import NotFoundError
+    from policy_store.networks.numpy_forward import FastNetwork, PolicyActor
     from policy_store.store import PolicyStore
-    from trainer.fast import FastNetwork, PolicyActor
 
     store = PolicyStore.open()
     try:
@@ -101,15 +115,15 @@ def _human_actor(env: Any) -> Any:
     return PolicyActor(FastNetwork(loaded.spec, loaded.tensors), np.random.default_rng(0))
 
 
-def _serve_and_call(cooking: dict[str, Any]) -> None:
+def _serve_and_call() -> None:
     """Register what one blended step needs, start `coexist serve`, and step an episode through it."""
     from policy_store.store import PolicyStore
+    from policy_store.worlds import trained_options
     from service.client import RestClient
     from service.demo_view import EpisodeView
     from service.process import free_port, spawn_serve, stop, wait_ready
     from service.schema import OtherAgent
     from trainer import envs
-    from trainer.evaluate import trained_options
 
     right_goals = ["bread_tomato", "bread_carrot", "bread_banana", "bread_pepper"]
     print("\n# the service: a task policy for the robot (left room), interaction policies for the four "
@@ -121,7 +135,7 @@ def _serve_and_call(cooking: dict[str, Any]) -> None:
     for seed, (kind, goal) in enumerate(needed):
         if (kind, goal) in served:  # trained, from the zoo
             continue
-        args = _write_policy(kind, cooking, 11 + seed)
+        args = _write_policy(kind, 11 + seed)
         spec = json.loads(Path(args[3]).read_text())
         store.register("cooking", kind, goal, Path(args[1]).read_bytes(), spec, actor="demo-operator",
                        aliases=["production"])
@@ -185,9 +199,6 @@ def main() -> None:
     _run("store", "envs", "register", "--all")
     _run("store", "envs")
 
-    from trainer import envs
-
-    cooking = envs.make("cooking").spec().as_dict()
     meta = root / "metadata.json"
     meta.write_text(json.dumps({"seed": 1, "hyperparameters": {"lr": 3e-4, "gamma": 0.99},
                                 "metrics": {"note": "random weights for the demo"}}))
@@ -196,11 +207,11 @@ def main() -> None:
     base = _latest_number("task", "tomato_lettuce")
     first, second = f"cooking/task/tomato_lettuce@{base + 1}", f"cooking/task/tomato_lettuce@{base + 2}"
     _run("store", "register", "cooking", "task", "tomato_lettuce",
-         *_write_policy("task", cooking, 1), "--metadata", str(meta), "--alias", "staging")
-    _run("store", "register", "cooking", "task", "tomato_lettuce", *_write_policy("task", cooking, 2))
+         *_write_policy("task", 1), "--metadata", str(meta), "--alias", "staging")
+    _run("store", "register", "cooking", "task", "tomato_lettuce", *_write_policy("task", 2))
     _run("store", "register", "cooking", "interaction", "bread_carrot",
-         *_write_policy("interaction", cooking, 3), "--trained-against", first)
-    _run("store", "register", "cooking", "task", "not_a_recipe", *_write_policy("task", cooking, 4),
+         *_write_policy("interaction", 3), "--trained-against", first)
+    _run("store", "register", "cooking", "task", "not_a_recipe", *_write_policy("task", 4),
          expect_fail=True)
     (root / "evil.pkl").write_bytes(b"\x80\x04\x95" + bytes(32))
     _run("store", "register", "cooking", "task", "tomato_lettuce", "--weights",
@@ -228,7 +239,7 @@ def main() -> None:
     print(f"\n# flipping one byte of {second}'s artifact behind the store's back")
     _run("store", "verify", expect_fail=True)
     _run("store", "audit")
-    _serve_and_call(cooking)
+    _serve_and_call()
     print(f"\nThe store is in {root}; point COEXIST_DATABASE_URL at it to explore:\n"
           f"  export COEXIST_DATABASE_URL={os.environ['COEXIST_DATABASE_URL']} "
           f"COEXIST_ARTIFACT_ROOT={os.environ['COEXIST_ARTIFACT_ROOT']}\n"

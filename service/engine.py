@@ -33,9 +33,9 @@ import torch
 
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
+from policy_store.networks.backends import Stack, make_stack, resolve_backend
 from policy_store.store import INT_MAX, LoadedPolicy, PolicyStore
 from service import steps
-from service.backends import Stack, make_stack, resolve_backend
 from service.blending import Mode
 from service.config import ServiceSettings
 from service.errors import (
@@ -173,7 +173,7 @@ class Engine:
         # torch thread that is not scheduled stalls every matmul (steps became many times slower
         # during an evaluation beside other work). The process serving an engine runs one.
         torch.set_num_threads(self.settings.torch_threads)
-        # What runs the stacked forwards (service/backends.py): "torch" or "onnxruntime", once.
+        # What runs the stacked forwards (policy_store/networks/backends.py): "torch" or "onnxruntime", once.
         self.backend = resolve_backend(self.settings.backend)
         self.stats = EngineStats()
         self._cache = ByteLRU(self.settings.cache_bytes, self.stats)

@@ -37,6 +37,7 @@ import torch
 from torch.nn import functional as F
 
 from policy_store.networks import NetworkSpec, build_loaded_module, parse_spec
+from policy_store.networks.numpy_forward import _im2col_index, sample_action
 from trainer.checkpoint import (
     Checkpoint,
     Saved,
@@ -48,7 +49,6 @@ from trainer.checkpoint import (
     restore_random_streams,
 )
 from trainer.config import check_device_name
-from trainer.fast import _im2col_index, sample_action
 from trainer.ppo import (
     EpisodeLog,
     LearnerEnv,

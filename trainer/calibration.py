@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 
 from policy_store.networks import NetworkSpec, build_loaded_module
+from policy_store.networks.numpy_forward import FastNetwork, sample_action
 from trainer import envs
 from trainer.config import check_ints, from_table
-from trainer.fast import FastNetwork, sample_action
 from trainer.single_agent import NEUTRAL_ACTION
 from trainer.views import goal_sampler
 

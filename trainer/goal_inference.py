@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from policy_store.networks import parse_spec
+from policy_store.networks.numpy_forward import FastNetwork, PolicyActor
 from trainer.config import from_table
-from trainer.fast import FastNetwork, PolicyActor
 from trainer.ppo import init_network
 from trainer.single_agent import NEUTRAL_ACTION
 

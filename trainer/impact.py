@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.fast import FastNetwork
+from policy_store.networks.numpy_forward import FastNetwork
 from trainer.single_agent import RewardStep
 
 

@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 
 from policy_store.artifacts import encode_safetensors
-from policy_store.networks import paper_spec
 from policy_store.store import PolicyStore
 from trainer import envs
+from trainer.architecture import paper_spec
 from trainer.ppo import PPOConfig
 from trainer.views import task_view
 

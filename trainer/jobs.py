@@ -16,12 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from policy_store.artifacts import encode_safetensors
-from policy_store.networks import paper_spec
+from policy_store.networks.numpy_forward import FastNetwork
 from policy_store.store import LoadedPolicy, PolicyStore
 from trainer import curves, envs
+from trainer.architecture import paper_spec
 from trainer.calibration import CalibrationConfig, calibrate_critic
 from trainer.checkpoint import Checkpoint
-from trainer.fast import FastNetwork
 from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
 from trainer.joint import joint_cost, joint_view, parse_combination, train_joint
 from trainer.ppo import PPOConfig, RestartRule, TrainResult, train_with_restarts

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from policy_store.entities import JOINT_GOAL_SEPARATOR
+from policy_store.networks.numpy_forward import FastNetwork, PolicyActor
 from trainer import envs
 from trainer.checkpoint import Checkpoint
-from trainer.fast import FastNetwork, PolicyActor
 from trainer.ppo import PPOConfig, ProgressCallback, TrainResult, train
 from trainer.single_agent import Actor, JointReward, SingleAgentView
 from trainer.views import goal_sampler, goals_for

@@ -2,10 +2,11 @@
 bonus annealed from 0.1 to 0.001, Adam with weight decay, separate policy and value networks.
 
 The loop reads top to bottom: :class:`PPOConfig` (Table 1), :func:`compute_gae`, :func:`ppo_loss`,
-then :func:`train`, which alternates :func:`collect_rollout` (numpy forward, ``trainer.fast``) and
-:func:`update` (torch, minibatches). The learner sees any :class:`LearnerEnv` — one agent's view of
-a coexist environment (``trainer.single_agent``) with its own reward: the task reward, the impact
-reward (``trainer.impact``) or the sum of all agents' rewards (``trainer.joint``).
+then :func:`train`, which alternates :func:`collect_rollout` (numpy forward,
+``policy_store.networks.numpy_forward``) and :func:`update` (torch, minibatches). The learner
+sees any :class:`LearnerEnv` — one agent's view of a coexist environment (``trainer.single_agent``)
+with its own reward: the task reward, the impact reward (``trainer.impact``) or the sum of all
+agents' rewards (``trainer.joint``).
 
 Choices where the paper is silent or ambiguous (also in ``docs/training.md``):
 
@@ -34,6 +35,7 @@ import torch
 from torch import nn
 
 from policy_store.networks import NetworkSpec, build_module, parse_spec
+from policy_store.networks.numpy_forward import FastNetwork, sample_action
 from trainer.checkpoint import (
     Checkpoint,
     Saved,
@@ -45,7 +47,6 @@ from trainer.checkpoint import (
     restore_random_streams,
 )
 from trainer.config import check_ints, from_table
-from trainer.fast import FastNetwork, sample_action
 
 AnnealUnit = Literal["episodes", "env_steps", "updates"]
 

@@ -1,7 +1,8 @@
 """One agent's view of a coexist environment, the learner's side of every training job.
 
 The learner controls one agent; every other agent acts from a supplied callable (a frozen task
-policy, ``trainer.fast.PolicyActor``) or, without one, takes the neutral action ``a_0`` (0, stay).
+policy, ``policy_store.networks.numpy_forward.PolicyActor``) or, without one, takes the neutral
+action ``a_0`` (0, stay).
 What the learner observes (its task view, or its interaction view paired with one other agent) and
 what it is rewarded with (a :class:`RewardSignal`) are chosen per job, so one PPO loop trains task
 policies (:class:`TaskReward`), interaction policies (``trainer.impact.ImpactReward``) and the joint

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from policy_store.networks import view_for
+from policy_store.networks.numpy_forward import FastNetwork, PolicyActor
 from trainer import envs
-from trainer.fast import FastNetwork, PolicyActor
 from trainer.impact import ImpactReward
 from trainer.single_agent import Actor, SingleAgentView, TaskReward
 

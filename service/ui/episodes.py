@@ -100,7 +100,7 @@ class LiveEpisodes:
         if not self._has_task_policy(env_name, goals[0]):
             raise NotFoundError(f"no {self.engine.settings.default_alias!r} task policy for agent_0's goal "
                                 f"{goals[0]!r} in {env_name}: register one, or pick another goal", "goals")
-        from trainer.evaluate import trained_options
+        from policy_store.worlds import trained_options
 
         options: dict[str, Any] = {"n_agents": n_agents, "goals": goals, "render_mode": "rgb_array"}
         if n_agents > 1:

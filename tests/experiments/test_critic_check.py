@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from experiments.critic_check import handover_pairs, handover_values
-from policy_store.networks import init_tensors, paper_spec, parse_spec
-from trainer.fast import FastNetwork
+from policy_store.networks import init_tensors, parse_spec
+from policy_store.networks.numpy_forward import FastNetwork
+from trainer.architecture import paper_spec
 
 
 def test_pairs_differ_only_by_the_helped_ingredient_moving_to_the_shared_column() -> None:

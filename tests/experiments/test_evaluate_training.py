@@ -86,9 +86,10 @@ def test_the_task_weight_blending_would_give_is_measured_along_the_policys_own_e
 
     from experiments.evaluate_training import _network, _run_episodes, evaluate_task
     from policy_store.artifacts import encode_safetensors
-    from policy_store.networks import init_tensors, paper_spec, parse_spec
+    from policy_store.networks import init_tensors, parse_spec
+    from policy_store.networks.numpy_forward import PolicyActor
     from trainer import envs
-    from trainer.fast import PolicyActor
+    from trainer.architecture import paper_spec
     from trainer.views import task_view
 
     store = PolicyStore.open(f"sqlite:///{tmp_path}/s.sqlite", str(tmp_path / "art"), check_schema=False)

@@ -5,7 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 from policy_store.artifacts import encode_safetensors
-from policy_store.networks import init_tensors, paper_spec, parse_spec
+from policy_store.networks import init_tensors, parse_spec
+from trainer.architecture import paper_spec
 
 TOY_ENV: dict[str, Any] = {
     "name": "toy",

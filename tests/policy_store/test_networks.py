@@ -7,14 +7,8 @@ import pytest
 import torch
 
 from policy_store.errors import InvalidInputError
-from policy_store.networks import (
-    build_module,
-    expected_tensors,
-    init_tensors,
-    paper_spec,
-    parameter_count,
-    parse_spec,
-)
+from policy_store.networks import build_module, expected_tensors, init_tensors, parameter_count, parse_spec
+from trainer.architecture import paper_spec
 
 
 @pytest.mark.parametrize(

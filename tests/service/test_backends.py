@@ -17,20 +17,20 @@ from pydantic import ValidationError
 from typer.testing import CliRunner
 
 from policy_store.networks import init_tensors, parse_spec
-from policy_store.store import PolicyStore
-from policy_store.zoo import import_zoo
-from service.backends import (
+from policy_store.networks.backends import (
     BackendUnavailableError,
     OnnxStackedPolicies,
     make_stack,
     resolve_backend,
 )
+from policy_store.networks.stacked import StackedPolicies
+from policy_store.store import PolicyStore
+from policy_store.zoo import import_zoo
 from service.cli import app as cli_app
 from service.config import ServiceSettings
 from service.engine import Engine
 from service.rest import create_app
 from service.schema import ActRequest, ActResponse, OtherAgent
-from service.stacked import StackedPolicies
 
 ZOO = Path(__file__).resolve().parents[2] / "zoo"
 MANIFEST = json.loads((ZOO / "manifest.json").read_text())

@@ -9,9 +9,10 @@ from typing import Any
 import numpy as np
 
 from policy_store.artifacts import encode_safetensors
-from policy_store.networks import init_tensors, paper_spec, parse_spec
+from policy_store.networks import init_tensors, parse_spec
 from policy_store.store import PolicyStore
 from trainer import envs
+from trainer.architecture import paper_spec
 from trainer.ppo import PPOConfig, RestartRule
 
 SMALL = PPOConfig(rollout_steps=64, buffer_size=128, update_epochs=2, minibatch_size=32,

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from policy_store.networks import paper_spec, parse_spec
+from policy_store.networks import parse_spec
 from policy_store.store import PolicyStore
 from tests.trainer.helpers import RULE, SMALL, SPEC, Coin
+from trainer.architecture import paper_spec
 from trainer.batched import StackedAdam, StackedNetworks, clip_per_seed, masked_ppo_loss, train_batched
 from trainer.plan import InlineExecutor, PlanError, batches, parse_plan, run_plan
 from trainer.ppo import PPOConfig, init_network, ppo_loss, train, train_with_restarts

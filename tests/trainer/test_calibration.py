@@ -10,11 +10,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from policy_store.networks import init_tensors, paper_spec, parse_spec
+from policy_store.networks import init_tensors, parse_spec
+from policy_store.networks.numpy_forward import FastNetwork
 from policy_store.store import PolicyStore
 from trainer import envs
+from trainer.architecture import paper_spec
 from trainer.calibration import CalibrationConfig, calibrate_critic, fit_value, record_partner_returns
-from trainer.fast import FastNetwork
 from trainer.plan import InlineExecutor, PlanError, load_plan, parse_plan, run_plan
 
 ROOT = Path(__file__).resolve().parents[2]

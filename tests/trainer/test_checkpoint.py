@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from policy_store.networks import paper_spec
 from tests.trainer.helpers import RULE, SPEC, Coin
+from trainer.architecture import paper_spec
 from trainer.checkpoint import Checkpoint
 from trainer.ppo import PPOConfig, TrainResult, train, train_with_restarts
 from trainer.views import interaction_view, task_view
@@ -46,7 +46,7 @@ def _particle_views(kind: str) -> Any:
     if kind == "task":
         return task_view("particle", "a0", {"n_agents": 1, "max_steps": 10})[0]
     from policy_store.networks import init_tensors, parse_spec
-    from trainer.fast import FastNetwork
+    from policy_store.networks.numpy_forward import FastNetwork
     from trainer.joint import joint_view
 
     spec = parse_spec(paper_spec("task", (4, 10, 10), action_count=5, hidden=(16, 16)))

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policy_store.networks import paper_spec, parse_spec
+from policy_store.networks import parse_spec
+from policy_store.networks.numpy_forward import FastNetwork
+from trainer.architecture import paper_spec
 from trainer.envs import make
-from trainer.fast import FastNetwork
 from trainer.goal_inference import (
     TIME_BINS,
     GIConfig,

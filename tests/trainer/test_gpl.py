@@ -12,10 +12,11 @@ import torch
 
 from policy_store.artifacts import encode_safetensors
 from policy_store.errors import InvalidInputError
-from policy_store.networks import build_module, expected_tensors, init_tensors, paper_spec, parse_spec
+from policy_store.networks import build_module, expected_tensors, init_tensors, parse_spec
+from policy_store.networks.numpy_forward import FastNetwork
 from policy_store.store import PolicyStore
+from trainer.architecture import paper_spec
 from trainer.evaluate import Scenario, evaluate
-from trainer.fast import FastNetwork
 from trainer.gpl import (
     GPLActor,
     GPLConfig,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from policy_store.networks import parse_spec
-from trainer.fast import FastNetwork
+from policy_store.networks.numpy_forward import FastNetwork
 from trainer.impact import ImpactReward, episode_impacts, impact_reward
 from trainer.ppo import init_network
 from trainer.views import interaction_view

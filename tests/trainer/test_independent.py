@@ -9,8 +9,9 @@ import pytest
 import torch
 from helpers import particle_seed_store
 
-from policy_store.networks import paper_spec, parse_spec
-from trainer.fast import FastNetwork
+from policy_store.networks import parse_spec
+from policy_store.networks.numpy_forward import FastNetwork
+from trainer.architecture import paper_spec
 from trainer.independent import PARTNER_ALIAS, sb3_model, sb3_tensors, task_gym, train_partners
 from trainer.ppo import PPOConfig
 from trainer.views import task_view

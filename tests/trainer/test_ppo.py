@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from policy_store.networks import paper_spec
+from trainer.architecture import paper_spec
 from trainer.ppo import PPOConfig, compute_gae, ppo_loss, train
 
 

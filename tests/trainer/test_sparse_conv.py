@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from policy_store.networks import paper_spec, parse_spec
+from policy_store.networks import parse_spec
+from trainer.architecture import paper_spec
 from trainer.ppo import GridForward, PPOConfig, Rollout, init_network, update
 from trainer.sparse_conv import SparseConvolution, dense_reference
 

@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from policy_store.artifacts import encode_safetensors
-from policy_store.networks import init_tensors, paper_spec, parse_spec
+from policy_store.networks import init_tensors, parse_spec
 from policy_store.store import PolicyStore
+from trainer.architecture import paper_spec
 
 REPO = Path(__file__).resolve().parents[2]
 FOCAL_GOAL = "cucumber_onion"

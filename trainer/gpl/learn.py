@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from policy_store.networks import parse_spec
-from trainer.fast import FastNetwork
+from policy_store.networks.numpy_forward import FastNetwork
 from trainer.gpl.config import LEARNER, GPLConfig, gpl_spec
 from trainer.gpl.network import GPLNetwork, joint_q, zero_rows, zero_slots
 from trainer.gpl.play import open_returns

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from trainer.fast import FastNetwork, sample_actions
+from policy_store.networks.numpy_forward import FastNetwork, sample_actions
 from trainer.gpl.config import LEARNER, GPLConfig, State
 from trainer.gpl.network import GPLNetwork, zero_slots
 from trainer.gpl.world import OpenForaging, teammate_actions

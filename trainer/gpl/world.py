@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from policy_store.networks.numpy_forward import FastNetwork, sample_actions
 from trainer import envs
 from trainer.envs.foraging import coordinate_views
-from trainer.fast import FastNetwork, sample_actions
 from trainer.gpl.config import LEARNER, OBSERVATIONS, TURNOVERS, GPLConfig
 
 # ---------------------------------------------------------------------------------------------

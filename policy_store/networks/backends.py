@@ -1,6 +1,6 @@
-"""Where the stacked forwards run: torch (:mod:`service.stacked`) or ONNX Runtime.
+"""Where the stacked forwards run: torch (:mod:`policy_store.networks.stacked`) or ONNX Runtime.
 
-:class:`OnnxStackedPolicies` does what :class:`~service.stacked.StackedPolicies` does — the
+:class:`OnnxStackedPolicies` does what :class:`~policy_store.networks.stacked.StackedPolicies` does — the
 ``head`` sub-network of G policies of one spec as one forward, logits (G, B, out) — as an ONNX
 graph run by ONNX Runtime. The graph is written here, node by node, from the spec and the
 policies' tensors as the store loaded them (verified safetensors, the one format of record); it
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from policy_store.networks import NetworkSpec
-from service.stacked import StackedPolicies
+from policy_store.networks.stacked import StackedPolicies
 
 BACKENDS = ("auto", "torch", "onnxruntime")
 OPSET = 17
@@ -75,8 +75,8 @@ def make_stack(spec: NetworkSpec, tensors: Sequence[dict[str, np.ndarray]], head
 class OnnxStackedPolicies:
     """The ``head`` sub-network of G policies with identical specs, as one ONNX Runtime session.
 
-    The same computation as :class:`~service.stacked.StackedPolicies`: an MLP's first layer is one
-    GEMM against the G weight matrices side by side; a conv_mlp's G filter banks are one
+    The same computation as :class:`~policy_store.networks.stacked.StackedPolicies`: an MLP's first
+    layer is one GEMM against the G weight matrices side by side; a conv_mlp's G filter banks are one
     convolution of G·C_out channels; every later layer is one batched MatMul over the G policies.
     """
 

@@ -5,7 +5,7 @@ rollouts); a rollout makes several such calls per env step (the learner's policy
 critic, every frozen partner, the partner's critic for the impact reward), so they all go through
 :class:`FastNetwork`. The 3×3 convolution is an im2col gather (a precomputed index array into the
 zero-padded input) followed by one matmul, which is exactly what ``nn.Conv2d`` with ``same``
-padding computes; ``tests/trainer/test_fast.py`` checks the outputs against the torch module.
+padding computes; ``tests/policy_store/test_numpy_forward.py`` checks the outputs against the torch module.
 
 The arrays may be views of a torch module's parameters (``from_module``): the optimiser updates
 those in place, so a learner's fast network always reads the current weights without copying.

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from policy_store.networks import build_loaded_module, init_tensors, paper_spec, parse_spec
-from service.stacked import StackedPolicies
+from policy_store.networks import build_loaded_module, init_tensors, parse_spec
+from policy_store.networks.stacked import StackedPolicies
+from trainer.architecture import paper_spec
 
 
 @pytest.mark.parametrize("shape", [[400], [4, 5, 6]])

@@ -3,7 +3,8 @@
 The architecture always comes from this code, never from the artifact: a spec names one of the
 paper's building blocks (an MLP, or one 3×3 convolution followed by an MLP for grid observations)
 and its sizes; :func:`expected_tensors` says exactly which tensors a safetensors file must hold
-for it, and :func:`build_module` builds the torch module those tensors load into.
+for it, and :func:`~policy_store.networks.modules.build_module` builds the torch module those
+tensors load into.
 The format is documented for operators in ``docs/artifact-format.md``.
 """
 
@@ -327,106 +328,6 @@ def _check_outputs(spec: NetworkSpec, kind: str, action_count: int, goal_count: 
                 f"({HEAD_OUTPUTS[name].replace('_', ' ')})",
                 f"spec.networks.{name}.output",
             )
-
-
-def build_module(spec: NetworkSpec) -> Any:
-    """The torch module for ``spec``; its ``state_dict`` keys are exactly ``expected_tensors``."""
-    import torch
-    from torch import nn
-
-    if any(n.architecture == "gpl" for n in spec.networks.values()):
-        raise InvalidInputError("spec: a gpl network is built by trainer.gpl.GPLNetwork, not here",
-                                "spec.networks")
-    act: type[nn.Module] = nn.Tanh if spec.activation == "tanh" else nn.ReLU
-
-    class Subnet(nn.Module):
-        def __init__(self, net: SubnetSpec) -> None:
-            super().__init__()
-            width = spec.input_size
-            self.conv: nn.Module | None = None
-            if net.architecture == "conv_mlp":
-                c, h, w = spec.input_shape
-                self.conv = nn.Conv2d(c, net.conv_channels, net.conv_kernel,
-                                      padding=net.conv_kernel // 2)
-                width = net.conv_channels * h * w
-            layers = []
-            for size in net.hidden:
-                layers.append(nn.Linear(width, size))
-                width = size
-            self.hidden = nn.ModuleList(layers)
-            self.output = nn.Linear(width, net.output)
-            self.act = act()
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            batch = x.shape[0]
-            if self.conv is not None:
-                x = self.act(self.conv(x.reshape(batch, *spec.input_shape)))
-            x = x.reshape(batch, -1)
-            for layer in self.hidden:
-                x = self.act(layer(x))
-            return self.output(x)
-
-    class SpecNetwork(nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.nets = nn.ModuleDict({n: Subnet(s) for n, s in spec.networks.items()})
-
-        def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-            return {name: net(x) for name, net in self.nets.items()}
-
-        def state_dict_for_artifact(self) -> dict[str, torch.Tensor]:
-            """Tensors named as the artifact format names them (no 'nets.' prefix)."""
-            return {k.removeprefix("nets."): v.detach().contiguous()
-                    for k, v in self.state_dict().items()}
-
-        def load_artifact_tensors(self, tensors: dict[str, Any]) -> None:
-            """Take tensors named as in the artifact (numpy arrays or torch tensors) as parameters.
-
-            The tensors are assigned, not copied: no parallel copy kernels (slow on a busy
-            machine) and no second buffer.
-            """
-            state = {f"nets.{k}": torch.as_tensor(v) for k, v in tensors.items()}
-            self.load_state_dict(state, strict=True, assign=True)
-
-    return SpecNetwork()
-
-
-def build_loaded_module(spec: NetworkSpec, tensors: dict[str, Any]) -> Any:
-    """The module for ``spec`` holding ``tensors``, built without a throw-away random init."""
-    import torch
-
-    with torch.device("meta"):
-        module = build_module(spec)
-    module.load_artifact_tensors(tensors)
-    return module.eval()
-
-
-def paper_spec(
-    kind: str,
-    input_shape: Sequence[int],
-    *,
-    action_count: int,
-    goal_count: int = 0,
-    conv: bool | None = None,
-    hidden: Sequence[int] = (64, 64),
-    conv_channels: int = 16,
-) -> dict[str, Any]:
-    """The paper's network for a policy kind (§3.5): two 64-unit layers, plus one 3×3
-    convolution with 16 channels on grid observations (``conv`` defaults to: the input is a grid).
-
-    Goal-inference models are fully connected over the stacked observations (§3.3).
-    """
-    shape = [int(d) for d in input_shape]
-    if kind == "goal_inference":
-        nets = {"goal": {"architecture": "mlp", "hidden": list(hidden), "output": goal_count}}
-    else:
-        use_conv = len(shape) == 3 if conv is None else conv
-        trunk: dict[str, Any] = {"architecture": "conv_mlp" if use_conv else "mlp",
-                                 "hidden": list(hidden)}
-        if use_conv:
-            trunk |= {"conv_channels": conv_channels, "conv_kernel": 3}
-        nets = {"policy": trunk | {"output": action_count}, "value": trunk | {"output": 1}}
-    return {"format": SPEC_FORMAT, "input_shape": shape, "activation": "tanh", "networks": nets}
 
 
 def init_tensors(spec: NetworkSpec, seed: int = 0) -> dict[str, Any]:

@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from policy_store.networks import paper_spec, parse_spec
-from trainer.fast import FastNetwork, PolicyActor, log_softmax, sample_action, sample_actions
+from policy_store.networks import parse_spec
+from policy_store.networks.numpy_forward import (
+    FastNetwork,
+    PolicyActor,
+    log_softmax,
+    sample_action,
+    sample_actions,
+)
+from trainer.architecture import paper_spec
 from trainer.ppo import init_network
 
 
