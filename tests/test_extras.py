@@ -160,7 +160,11 @@ def test_serve_alone_serves_and_stores_but_does_not_train(roles: dict[str, Futur
     venv = roles["serve"].result(timeout=900)
     _assert_locked_and_consistent(venv, {"serve"})
     probe = _run([venv / "bin" / "python", "-c",
-                  "import service.serve, service.rest.app, service.grpc.server, service.engine"],
+                  "import service.serve, service.rest.app, service.grpc.server, service.engine\n"
+                  # the console's templates are package data of the wheel, found from the install
+                  "from service.ui.templating import render\n"
+                  "assert 'id=\"sign-in\"' in render('login.html', title='t', who=None, active='',"
+                  " next='/ui', error=None)"],
                  cwd=tmp_path, timeout=120)
     assert probe.returncode == 0, probe.stderr
     trained = _coexist(venv, tmp_path, "train", str(source / "trainer" / "plans" / "tiny.toml"),

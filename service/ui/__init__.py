@@ -1,7 +1,8 @@
 """The operator's web console at ``/ui``: store, training curves, evaluations, audit, a live episode.
 
-Server-rendered HTML with one small hand-written script (the live episode); charts are SVG drawn
-on the server. Everything ships in this package: nothing is fetched from elsewhere at run time.
+Server-rendered HTML from Jinja2 templates (``templates/``, package data) with one small
+hand-written script (the live episode); charts are SVG drawn on the server. Everything ships in
+this package: nothing is fetched from elsewhere at run time.
 """
 
 from service.ui.routes import ConsoleSettings, console_router

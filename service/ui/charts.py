@@ -1,10 +1,11 @@
-"""Line charts as inline SVG, drawn on the server: no chart library, nothing fetched by the browser."""
+"""Line charts drawn on the server: the geometry here, the SVG in templates/chart.html (no chart
+library, nothing fetched by the browser)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from html import escape
+from dataclasses import dataclass
 
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf")
 WIDTH, HEIGHT = 420, 220
@@ -33,20 +34,56 @@ def _label(value: float) -> str:
     return f"{value:.4g}"
 
 
+@dataclass(frozen=True)
+class Tick:
+    at: float
+    """Where it is drawn, in SVG coordinates (y for the y axis, x for the x axis)."""
+    label: str
+
+
+@dataclass(frozen=True)
+class Series:
+    name: str
+    colour: str
+    runs: tuple[tuple[tuple[float, float], ...], ...]
+    """The points between gaps, in SVG coordinates: each run of more than one is a line; a
+    run of 12 points or fewer also shows its points."""
+
+
+@dataclass(frozen=True)
+class Chart:
+    """What templates/chart.html draws: a titled plot area, its ticks, optional reference line, series."""
+
+    title: str
+    empty: bool = False
+    x_label: str = ""
+    y_ticks: tuple[Tick, ...] = ()
+    x_ticks: tuple[Tick, ...] = ()
+    reference: Tick | None = None
+    series: tuple[Series, ...] = ()
+    width: int = WIDTH
+    height: int = HEIGHT
+    left: int = MARGIN_LEFT
+    top: int = MARGIN_TOP
+    right: int = WIDTH - MARGIN_RIGHT
+    bottom: int = HEIGHT - MARGIN_BOTTOM
+    plot_width: int = WIDTH - MARGIN_LEFT - MARGIN_RIGHT
+    plot_height: int = HEIGHT - MARGIN_TOP - MARGIN_BOTTOM
+
+
 def line_chart(title: str, xs: Sequence[float | None], series: Mapping[str, Sequence[float | None]], *,
                x_label: str = "", y_range: tuple[float, float] | None = None,
-               reference: tuple[str, float] | None = None) -> str:
-    """One SVG chart of named series over shared ``xs``; None/NaN points are gaps.
+               reference: tuple[str, float] | None = None) -> Chart:
+    """One chart of named series over shared ``xs``; None/NaN points are gaps.
 
-    ``reference`` draws a dashed horizontal line (e.g. chance level) with its label.
+    ``reference`` is a dashed horizontal line (e.g. chance level) with its label.
     """
     ys_all = [y for ys in series.values() for y in _finite(ys)]
     if reference is not None:
         ys_all.append(reference[1])
     xs_f = [float(i if x is None else x) for i, x in enumerate(xs)]
     if not ys_all or not xs_f:
-        return (f'<figure class="chart"><figcaption>{escape(title)}</figcaption>'
-                '<p class="muted">no data recorded</p></figure>')
+        return Chart(title, empty=True)
     y_lo, y_hi = y_range if y_range is not None else (min(ys_all), max(ys_all))
     if y_hi - y_lo < 1e-12:
         pad = abs(y_hi) * 0.1 or 1.0
@@ -63,55 +100,25 @@ def line_chart(title: str, xs: Sequence[float | None], series: Mapping[str, Sequ
     def sy(y: float) -> float:
         return MARGIN_TOP + (1 - (y - y_lo) / (y_hi - y_lo)) * plot_h
 
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {WIDTH} {HEIGHT}" '
-             f'width="{WIDTH}" height="{HEIGHT}" role="img" aria-label="{escape(title)}">',
-             f'<rect x="{MARGIN_LEFT}" y="{MARGIN_TOP}" width="{plot_w}" height="{plot_h}" '
-             'fill="#fff" stroke="#bbb"/>']
-    for t in _ticks(y_lo, y_hi):
-        y = sy(t)
-        parts.append(f'<line x1="{MARGIN_LEFT}" x2="{WIDTH - MARGIN_RIGHT}" y1="{y:.1f}" y2="{y:.1f}" '
-                     'stroke="#eee"/>')
-        parts.append(f'<text x="{MARGIN_LEFT - 4}" y="{y + 4:.1f}" text-anchor="end" '
-                     f'class="tick">{_label(t)}</text>')
-    for t in _ticks(x_lo, x_hi):
-        x = sx(t)
-        parts.append(f'<text x="{x:.1f}" y="{HEIGHT - MARGIN_BOTTOM + 14}" text-anchor="middle" '
-                     f'class="tick">{_label(t)}</text>')
-    if x_label:
-        parts.append(f'<text x="{MARGIN_LEFT + plot_w / 2:.1f}" y="{HEIGHT - 4}" text-anchor="middle" '
-                     f'class="axis">{escape(x_label)}</text>')
-    if reference is not None:
-        y = sy(reference[1])
-        parts.append(f'<line x1="{MARGIN_LEFT}" x2="{WIDTH - MARGIN_RIGHT}" y1="{y:.1f}" y2="{y:.1f}" '
-                     'stroke="#888" stroke-dasharray="4 3"/>')
-        parts.append(f'<text x="{WIDTH - MARGIN_RIGHT - 4}" y="{y - 4:.1f}" text-anchor="end" '
-                     f'class="tick">{escape(reference[0])}</text>')
+    drawn = []
     for k, (name, ys) in enumerate(series.items()):
-        colour = PALETTE[k % len(PALETTE)]
         runs: list[list[tuple[float, float]]] = [[]]
         for x, value in zip(xs_f, ys, strict=False):
             if value is None or not math.isfinite(float(value)):
                 runs.append([])
             else:
                 runs[-1].append((sx(x), sy(float(value))))
-        for run in runs:
-            if len(run) > 1:
-                points = " ".join(f"{px:.1f},{py:.1f}" for px, py in run)
-                parts.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.6" '
-                             f'points="{points}"/>')
-            if len(run) <= 12:
-                parts += [f'<circle cx="{px:.1f}" cy="{py:.1f}" r="2.6" fill="{colour}"/>'
-                          for px, py in run]
-        parts.append(f'<text x="{MARGIN_LEFT + 6 + 110 * k}" y="{MARGIN_TOP - 8}" fill="{colour}" '
-                     f'class="legend">■ {escape(name)}</text>')
-    parts.append("</svg>")
-    return (f'<figure class="chart" data-chart="{escape(title)}"><figcaption>{escape(title)}'
-            f'</figcaption>{"".join(parts)}</figure>')
+        drawn.append(Series(name, PALETTE[k % len(PALETTE)], tuple(tuple(run) for run in runs)))
+    return Chart(title, x_label=x_label,
+                 y_ticks=tuple(Tick(sy(t), _label(t)) for t in _ticks(y_lo, y_hi)),
+                 x_ticks=tuple(Tick(sx(t), _label(t)) for t in _ticks(x_lo, x_hi)),
+                 reference=None if reference is None else Tick(sy(reference[1]), reference[0]),
+                 series=tuple(drawn))
 
 
-def training_charts(curves: dict[str, object]) -> list[str]:
+def training_charts(curves: dict[str, object]) -> list[Chart]:
     """The charts of a version's recorded ``curves`` (PPO jobs and GI models); [] when none."""
-    charts: list[str] = []
+    charts: list[Chart] = []
     if "accuracy_by_time" in curves:
         acc = _floats(curves.get("accuracy_by_time"))
         centres = [(i + 0.5) / len(acc) for i in range(len(acc))]
