@@ -28,8 +28,8 @@ from policy_store.store import PolicyStore
 from policy_store.zoo import import_zoo
 from trainer import stats
 from trainer.evaluate import EpisodeResult, Scenario, evaluate, trained_world
-from trainer.plan import code_revision
 from trainer.results import SCENARIOS
+from trainer.runner import code_revision
 
 METHODS = ("entropy", "equal", "task")
 VARIANTS = {"leaves": {}, "stays": {"stay_after_delivery": True}}

@@ -33,8 +33,8 @@ import numpy as np
 from policy_store.networks.numpy_forward import FastNetwork, PolicyActor
 from policy_store.store import PolicyStore
 from service.blending import log_softmax, normalized_entropy
-from trainer.jobs import JobSpec
-from trainer.plan import Plan, find_existing, load_plan
+from trainer.jobs import JobSpec, find_existing
+from trainer.plan import Plan, load_plan
 from trainer.single_agent import NEUTRAL_ACTION, SingleAgentView, TaskReward
 from trainer.views import goal_sampler, task_view
 
@@ -126,7 +126,7 @@ def evaluate_interaction(store: PolicyStore, job: JobSpec, ref: str, task_ref: s
 
 def _cost(version: Any) -> dict[str, Any]:
     """What the job cost: its wall time and env steps, with every restart attempt
-    (``trainer.ppo.RestartRule``) and the critic calibration (``trainer.calibration``) counted."""
+    (``trainer.restarts.RestartRule``) and the critic calibration (``trainer.calibration``) counted."""
     meta = version.metadata
     summary = meta.get("summary", {})
     cost = {"wall_time_s": summary.get("wall_time_s"), "env_steps": summary.get("env_steps"),

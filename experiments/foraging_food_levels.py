@@ -35,7 +35,7 @@ from policy_store.store import PolicyStore
 from policy_store.worlds import version_world
 from trainer.envs.foraging import ACTIONS, ForagingEnv
 from trainer.evaluate import SEED_ALIAS, alias_training_seeds
-from trainer.plan import code_revision
+from trainer.runner import code_revision
 from trainer.stats import mean_ci, welch
 
 EVAL_SEED = 20_261_222

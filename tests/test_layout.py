@@ -49,3 +49,23 @@ def test_the_import_contracts_hold() -> None:
     done = subprocess.run([lint], capture_output=True, text=True, cwd=TESTS.parent, timeout=300)
     assert done.returncode == 0, done.stdout[-3000:]
     assert "Contracts: 5 kept, 0 broken." in done.stdout
+
+
+def _forbidden(contract: str) -> set[str]:
+    import configparser
+
+    config = configparser.ConfigParser()
+    config.read(TESTS.parent / ".importlinter")
+    return set(config[f"importlinter:contract:{contract}"]["forbidden_modules"].split())
+
+
+@pytest.mark.parametrize("contract", ["envs-stand-alone", "service-uses-the-env-registry"])
+def test_the_trainer_contracts_name_every_trainer_module_but_the_env_registry(contract: str) -> None:
+    # Both contracts list the trainer's modules one by one (all but trainer.envs): a new module
+    # missing from the list would be outside the layering without anyone noticing.
+    trainer = TESTS.parent / "trainer"
+    modules = {f"trainer.{p.stem}" for p in trainer.glob("*.py") if p.stem != "__init__"}
+    modules |= {f"trainer.{p.parent.name}" for p in trainer.glob("*/__init__.py") if p.parent.name != "envs"}
+    listed = {m for m in _forbidden(contract) if m.startswith("trainer.")}
+    assert modules - listed == set(), f"add them to [{contract}] in .importlinter"
+    assert listed - modules == set(), "these are gone: remove them from .importlinter"

@@ -49,16 +49,8 @@ from trainer.checkpoint import (
     restore_random_streams,
 )
 from trainer.config import check_device_name
-from trainer.ppo import (
-    EpisodeLog,
-    LearnerEnv,
-    PPOConfig,
-    RestartRule,
-    Rollout,
-    TrainResult,
-    compute_gae,
-    init_network,
-)
+from trainer.ppo import EpisodeLog, LearnerEnv, PPOConfig, Rollout, TrainResult, compute_gae, init_network
+from trainer.restarts import RestartRule
 from trainer.sparse_conv import StackedSparseConvolution
 
 SeedProgress = Callable[[int, dict[str, float]], None]
@@ -366,7 +358,7 @@ def train_batched(
 ) -> list[tuple[TrainResult, list[dict[str, Any]]]]:
     """Train one policy per seed, ``envs[i]`` being seed ``seeds[i]``'s learner environment.
 
-    Returns, per seed, what ``trainer.ppo.train_with_restarts`` returns for it: the kept run and
+    Returns, per seed, what ``trainer.restarts.train_with_restarts`` returns for it: the kept run and
     every attempt's record. Under ``rule`` an abandoned seed starts its next attempt in its slot
     while the others go on. With ``checkpoints`` (one per seed, or None for a seed without), each
     seed resumes from its own save and saves between updates, every ``every_s`` seconds; a

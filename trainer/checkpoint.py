@@ -267,3 +267,33 @@ def history_to_json(history: list[dict[str, float]]) -> list[dict[str, Any]]:
 
 def history_from_json(rows: list[dict[str, Any]]) -> list[dict[str, float]]:
     return [{k: float(v) for k, v in row.items()} for row in rows]
+
+
+def run_tensors(module: Any, optimizer: torch.optim.Optimizer,
+                    generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """A PPO run's networks, Adam's per-parameter state and its minibatch generator, as tensors
+    (what :func:`resume_run` loads back)."""
+    tensors = {f"module.{name}": t for name, t in module.state_dict().items()}
+    for index, values in optimizer.state_dict()["state"].items():
+        tensors |= {f"optimizer.{index}.{key}": t for key, t in values.items()}
+    return tensors | {"generator": generator_tensor(generator)}
+
+
+def resume_run(saved: Saved, module: Any, optimizer: torch.optim.Optimizer, generator: torch.Generator,
+               runner: Any) -> tuple[list[dict[str, float]], list[dict[str, Any]]]:
+    """Load a save into a freshly built PPO run (``runner``: its rollout collector, which restores
+    its own env and streams); (history, resumed records)."""
+    t = saved.tensors
+    module.load_state_dict({k[len("module."):]: v for k, v in t.items() if k.startswith("module.")})
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in t.items():
+        if key.startswith("optimizer."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": optimizer.state_dict()["param_groups"]})
+    generator.set_state(t["generator"])
+    runner.resume(saved.state["runner"], t)
+    resumed = [*saved.state.get("resumed", []),
+               {"episode": len(runner.log.returns), "env_steps": runner.env_steps,
+                "saved_by": saved.state.get("writer", "")}]
+    return history_from_json(saved.state["history"]), resumed

@@ -172,15 +172,9 @@ def train_plan(
     """Train a plan's policies into the store; jobs already there (same plan and seed) are skipped."""
     from policy_store.config import StoreSettings
     from policy_store.errors import StoreError
-    from trainer.plan import (
-        InlineExecutor,
-        LocalExecutor,
-        PlanError,
-        default_workers,
-        load_plan,
-        run_plan,
-        select_jobs,
-    )
+    from trainer.executors import InlineExecutor, LocalExecutor, default_workers
+    from trainer.plan import PlanError, load_plan, select_jobs
+    from trainer.runner import run_plan
 
     with _clean_errors():
         try:
@@ -239,7 +233,7 @@ def _print_status(plan: Any, url: str, artifact_root: str | None, only: list[str
                   checkpoints: Path | None) -> None:
     from policy_store.errors import StoreError
     from policy_store.store import PolicyStore
-    from trainer.plan import plan_status
+    from trainer.runner import plan_status
 
     try:
         store = PolicyStore.open(url, artifact_root)

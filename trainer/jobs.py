@@ -24,7 +24,8 @@ from trainer.calibration import CalibrationConfig, calibrate_critic
 from trainer.checkpoint import Checkpoint
 from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
 from trainer.joint import joint_cost, joint_view, parse_combination, train_joint
-from trainer.ppo import PPOConfig, RestartRule, TrainResult, train_with_restarts
+from trainer.ppo import PPOConfig, TrainResult
+from trainer.restarts import RestartRule, train_with_restarts
 from trainer.views import goal_sampler, interaction_view, observation_shape, task_view
 
 Report = Callable[[str, dict[str, float]], None]
@@ -54,7 +55,7 @@ class JobSpec:
     gpl: dict[str, Any] = field(default_factory=dict)
     """GPL jobs: ``trainer.gpl.GPLConfig`` overrides."""
     restart: dict[str, Any] = field(default_factory=dict)
-    """PPO jobs: ``trainer.ppo.RestartRule`` fields; empty: one run."""
+    """PPO jobs: ``trainer.restarts.RestartRule`` fields; empty: one run."""
     critic_calibration: dict[str, Any] | None = None
     """Interaction jobs: ``trainer.calibration.CalibrationConfig`` fields; None: no calibration."""
 

@@ -9,9 +9,9 @@ skipped and its version reused, which is how an interrupted plan resumes. The fo
 in ``docs/training.md``; ``trainer/plans/`` holds the plans shipped with the package, and
 ``experiments/plans/`` the plans of experiments (not shipped).
 
-Executors are the seam for running elsewhere: anything with ``submit(job, ctx) -> Future`` and
-``shutdown()`` can run the graph (:class:`InlineExecutor` in this process, :class:`LocalExecutor`
-in a process pool; ``trainer.ray_executor.RayExecutor`` as Ray tasks on a cluster).
+This module is the plan file and its job graph (:func:`parse_plan`, :func:`select_jobs`,
+:func:`batches`); :mod:`trainer.runner` runs a plan against a store (:func:`~trainer.runner.run_plan`,
+:func:`~trainer.runner.plan_status`) on one of the executors of :mod:`trainer.executors`.
 """
 
 from __future__ import annotations
@@ -19,21 +19,14 @@ from __future__ import annotations
 import fnmatch
 import hashlib
 import json
-import multiprocessing
-import os
-import queue
-import subprocess
-import threading
-import time
 import tomllib
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from trainer.config import check_device_name
-from trainer.jobs import JobSpec, Report, RunContext, find_existing, run_batch, run_job
+from trainer.jobs import JobSpec
 
 KINDS = ("task", "goal_inference", "interaction", "joint", "gpl")
 _SECTION_KEYS = {
@@ -124,7 +117,7 @@ def _checked_table(section: dict[str, Any], key: str, where: str, config: Any) -
 
 def _restart(section: dict[str, Any], where: str, episodes: int) -> dict[str, Any]:
     """The section's ``restart`` table, checked as a ``RestartRule`` against the job's budget."""
-    from trainer.ppo import RestartRule
+    from trainer.restarts import RestartRule
 
     if not _table(section, "restart", where):  # absent or empty: one run
         return {}
@@ -325,179 +318,6 @@ def load_plan(path: str | Path) -> Plan:
     return parse_plan(raw, source=str(p))
 
 
-# ---------------------------------------------------------------------------------------------
-# Executors
-
-
-class Executor(Protocol):
-    """Runs jobs somewhere; the scheduler only submits and waits on the futures."""
-
-    def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
-        """Start ``job``; the future resolves to ``run_job``'s result."""
-        ...
-
-    def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
-        """Progress reports that arrived since the last call."""
-        ...
-
-    def shutdown(self) -> None:
-        """Stop accepting jobs and release the workers."""
-        ...
-
-
-class InlineExecutor:
-    """Runs each job in the calling process, synchronously (``--jobs 1``, tests, debugging)."""
-
-    def __init__(self, report: Report | None = None) -> None:
-        self._report: Report = report or (lambda job_id, stats: None)
-
-    def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
-        """Run the job now; its outcome (or its exception) is in the returned future."""
-        future: Future[dict[str, Any]] = Future()
-        try:
-            future.set_result(run_job(job, ctx, self._report))
-        except Exception as exc:
-            future.set_exception(exc)
-        return future
-
-    def submit_batch(self, jobs: list[JobSpec], ctxs: list[RunContext]) -> Future[list[dict[str, Any]]]:
-        """Run the seeds of one job together now (``trainer.jobs.run_batch``)."""
-        future: Future[list[dict[str, Any]]] = Future()
-        try:
-            future.set_result(run_batch(jobs, ctxs, self._report))
-        except Exception as exc:
-            future.set_exception(exc)
-        return future
-
-    def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
-        """Inline jobs report straight to the callback."""
-        return iter(())
-
-    def shutdown(self) -> None:
-        """Nothing to release."""
-
-
-_PROGRESS_QUEUE: Any = None
-
-
-def _worker_init(progress_queue: Any, parent: int) -> None:
-    global _PROGRESS_QUEUE
-    # ``parent`` comes from the parent itself: by the time this runs (after seconds of imports to
-    # unpickle it), a killed parent's worker already has another.
-    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True,
-                     name="exit-with-parent").start()
-    _PROGRESS_QUEUE = progress_queue
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def _exit_with_parent(parent: int, every_s: float = 0.5) -> None:
-    """End this worker once the `coexist train` that started it is gone. A run stopped by a
-    signal to its main process alone (``kill PID``, a service manager) otherwise left its workers
-    training on, orphaned, writing checkpoints and versions that a rerun would race with."""
-    while os.getppid() == parent:
-        time.sleep(every_s)
-    os._exit(1)
-
-
-def _queue_report(job_id: str, stats: dict[str, float]) -> None:
-    if _PROGRESS_QUEUE is not None:
-        _PROGRESS_QUEUE.put((job_id, stats))
-
-
-def _run_in_worker(job: JobSpec, ctx: RunContext) -> dict[str, Any]:
-    return run_job(job, ctx, _queue_report)
-
-
-def _run_batch_in_worker(jobs: list[JobSpec], ctxs: list[RunContext]) -> list[dict[str, Any]]:
-    return run_batch(jobs, ctxs, _queue_report)
-
-
-class LocalExecutor:
-    """A pool of ``workers`` processes on this machine (spawned: no forked torch state)."""
-
-    def __init__(self, workers: int) -> None:
-        context = multiprocessing.get_context("spawn")
-        self._queue = context.Queue()
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=context,
-                                         initializer=_worker_init, initargs=(self._queue, os.getpid()))
-
-    def submit(self, job: JobSpec, ctx: RunContext) -> Future[dict[str, Any]]:
-        """Queue the job on the pool."""
-        return self._pool.submit(_run_in_worker, job, ctx)
-
-    def submit_batch(self, jobs: list[JobSpec], ctxs: list[RunContext]) -> Future[list[dict[str, Any]]]:
-        """Queue the seeds of one job on the pool, as one process's work."""
-        return self._pool.submit(_run_batch_in_worker, jobs, ctxs)
-
-    def poll_progress(self) -> Iterator[tuple[str, dict[str, float]]]:
-        """Drain the workers' progress reports."""
-        while True:
-            try:
-                yield self._queue.get_nowait()
-            except queue.Empty:
-                return
-
-    def shutdown(self) -> None:
-        """Wait for running jobs, then stop the workers."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-# ---------------------------------------------------------------------------------------------
-# Running a plan
-
-
-@dataclass
-class PlanReport:
-    """What a run did with each job."""
-
-    trained: dict[str, str] = field(default_factory=dict)
-    """Job id → the version it registered."""
-    skipped: dict[str, str] = field(default_factory=dict)
-    """Job id → the version already in the store from an earlier run."""
-    failed: dict[str, str] = field(default_factory=dict)
-    """Job id → why it failed (or which input failed)."""
-    summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        """Every job has a version."""
-        return not self.failed
-
-
-def code_revision() -> str:
-    """The trainer's git commit, with ``-dirty`` when the work tree has changes; else "unknown"."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return sha + ("-dirty" if dirty else "")
-
-
-def register_environment(store: Any, env_name: str, actor: str) -> None:
-    """Declare the environment with its default interface, unless it is already declared."""
-    from policy_store.errors import NotFoundError
-
-    try:
-        store.get_environment(env_name)
-        return
-    except NotFoundError:
-        pass
-    from trainer.env_check import ContractError, registrable_spec
-
-    try:
-        spec = registrable_spec(env_name)
-    except ContractError as exc:
-        raise PlanError(str(exc)) from None
-    store.register_environment(spec["name"], spec["observation_shapes"], spec["action_count"],
-                               spec["goals"], spec["options"], actor=actor)
-
-
 def batches(plan: Plan, jobs: Sequence[JobSpec]) -> list[list[JobSpec]]:
     """``jobs`` grouped as they train: the seeds of one task, interaction or joint job together, at most
     ``plan.seed_batch`` a group (``trainer.jobs.batch_key``); every other job alone. In the
@@ -517,157 +337,3 @@ def batches(plan: Plan, jobs: Sequence[JobSpec]) -> list[list[JobSpec]]:
             out.append(chunks[-1])
         chunks[-1].append(job)
     return out
-
-
-def plan_status(plan: Plan, store: Any, only: Sequence[str] | None = None,
-                checkpoint_dir: str | Path | None = None) -> list[dict[str, Any]]:
-    """Each job's state against ``store``: ``done`` (with its ref), ``to run``, ``not selected``
-    (``only`` leaves it out) or ``blocked`` (an input is neither in the store nor to run). With
-    ``checkpoint_dir``, a job to run that has a save there says where it resumes (``checkpoint``:
-    ``Checkpoint.progress``)."""
-    from trainer.jobs import checkpoint_for
-
-    selected = select_jobs(plan, only) if only else {j.id for j in plan.jobs}
-    refs = {job.id: find_existing(store, job) for job in plan.jobs}
-    rows, will_exist = [], {j for j, r in refs.items() if r is not None}
-    for job in plan.jobs:  # dependency order: inputs come first
-        row: dict[str, Any] = {"job": job.id, "episodes": job.episodes, "ref": refs[job.id]}
-        if refs[job.id] is not None:
-            row["state"] = "done"
-        elif job.id not in selected:
-            row["state"] = "not selected"
-        else:
-            missing = [d for d in plan.depends.get(job.id, ()) if d not in will_exist]
-            row["state"] = "blocked" if missing else "to run"
-            if missing:
-                row["waits_for"] = missing
-            else:
-                will_exist.add(job.id)
-            saved = checkpoint_for(job, checkpoint_dir).progress() if checkpoint_dir else None
-            if saved is not None:
-                row["checkpoint"] = saved
-        rows.append(row)
-    to_run = [plan.job(r["job"]) for r in rows if r["state"] == "to run"]
-    by_id = {r["job"]: r for r in rows}
-    for number, group in enumerate(batches(plan, to_run), 1):
-        if len(group) > 1:
-            for job in group:
-                by_id[job.id]["batch"] = {"number": number, "seeds": [j.seed for j in group]}
-    return rows
-
-
-ProgressHook = Callable[[str, str, dict[str, Any]], None]
-"""(job id, event: skipped | started | progress | finished | failed, details)."""
-
-
-def run_plan(
-    plan: Plan,
-    *,
-    database_url: str,
-    artifact_root: str | None,
-    executor: Executor,
-    out_dir: str | Path,
-    actor: str = "trainer",
-    on_event: ProgressHook | None = None,
-    only: Sequence[str] | None = None,
-    checkpoint_dir: str | Path | None = None,
-    checkpoint_every_s: float = 300.0,
-    device: str | None = None,
-) -> PlanReport:
-    """Run every job of ``plan`` whose result is not in the store yet, inputs before their users.
-
-    With ``only`` (globs on job ids, :func:`select_jobs`), just the matching jobs run: a long plan
-    split over machines or several runs. Their inputs must be in the store or selected too; a job
-    whose input is neither fails with that said, and nothing else is trained for it.
-
-    With ``checkpoint_dir``, PPO jobs (task, interaction, joint) save their state there every
-    ``checkpoint_every_s`` seconds, and a job stopped mid-way resumes from its last save.
-
-    ``device`` (default: the plan's) is where PPO jobs train their networks.
-    """
-    from policy_store.store import PolicyStore
-
-    notify: ProgressHook = on_event or (lambda job_id, event, details: None)
-    report = PlanReport()
-    store = PolicyStore.open(database_url, artifact_root)
-    try:
-        register_environment(store, plan.env, actor)
-        status = plan_status(plan, store, only)
-    finally:
-        store.close()
-
-    done: dict[str, str] = {}
-    pending: list[JobSpec] = []
-    for row in status:
-        job_id = row["job"]
-        if row["state"] == "done":
-            done[job_id] = report.skipped[job_id] = row["ref"]
-            notify(job_id, "skipped", {"ref": row["ref"]})
-        elif row["state"] == "to run":
-            pending.append(plan.job(job_id))
-        elif row["state"] == "blocked":  # only with ``only``: an input nothing will provide
-            report.failed[job_id] = (f"its input {', '.join(row['waits_for'])} is not in the store "
-                                     "and is not trained by this run (--only)")
-            notify(job_id, "failed", {"error": report.failed[job_id]})
-    base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias,
-                      checkpoint_dir=None if checkpoint_dir is None else str(checkpoint_dir),
-                      checkpoint_every_s=checkpoint_every_s, device=device or plan.device)
-    # The seeds of one job go together when the executor can (``submit_batch``); a group is
-    # submitted once every job of it is ready, which the seeds of a job are at the same time.
-    batching = hasattr(executor, "submit_batch")
-    groups = batches(plan, pending) if batching else [[job] for job in pending]
-    running: dict[Future[Any], list[JobSpec]] = {}
-    try:
-        while groups or running:
-            for group in list(groups):
-                deps = {job.id: plan.depends.get(job.id, ()) for job in group}
-                broken = [job for job in group if any(d in report.failed for d in deps[job.id])]
-                if broken:
-                    groups.remove(group)
-                    for job in broken:
-                        failed_inputs = ", ".join(d for d in deps[job.id] if d in report.failed)
-                        report.failed[job.id] = f"an input failed: {failed_inputs}"
-                        notify(job.id, "failed", {"error": report.failed[job.id]})
-                    rest = [job for job in group if job not in broken]
-                    if rest:
-                        groups.append(rest)
-                elif all(d in done for job in group for d in deps[job.id]):
-                    groups.remove(group)
-                    ctxs = [replace(base, inputs={plan.job(d).goal: done[d] for d in deps[job.id]})
-                            for job in group]
-                    for job in group:
-                        notify(job.id, "started", {"episodes": job.episodes, "seed_batch": len(group)})
-                    future = (executor.submit(group[0], ctxs[0]) if len(group) == 1
-                              else executor.submit_batch(group, ctxs))  # type: ignore[attr-defined]
-                    running[future] = group
-            if not running:
-                continue
-            finished, _ = wait(list(running), timeout=0.25, return_when=FIRST_COMPLETED)
-            for job_id, stats in executor.poll_progress():
-                notify(job_id, "progress", stats)
-            for future in finished:
-                group = running.pop(future)
-                try:
-                    result = future.result()
-                except Exception as exc:
-                    for job in group:
-                        report.failed[job.id] = f"{type(exc).__name__}: {exc}"
-                        notify(job.id, "failed", {"error": report.failed[job.id]})
-                    continue
-                for job, outcome in zip(group, result if len(group) > 1 else [result], strict=True):
-                    done[job.id] = outcome["ref"]
-                    if outcome.get("reused"):  # another run registered it after this one started
-                        report.skipped[job.id] = outcome["ref"]
-                        notify(job.id, "skipped", {"ref": outcome["ref"]})
-                        continue
-                    report.trained[job.id] = outcome["ref"]
-                    report.summaries[job.id] = outcome["summary"]
-                    notify(job.id, "finished", outcome)
-    finally:
-        executor.shutdown()
-    return report
-
-
-def default_workers() -> int:
-    """One job per core."""
-    return max(1, os.cpu_count() or 1)

@@ -28,7 +28,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -38,15 +38,17 @@ from policy_store.networks import NetworkSpec, build_module, parse_spec
 from policy_store.networks.numpy_forward import FastNetwork, sample_action
 from trainer.checkpoint import (
     Checkpoint,
-    Saved,
-    generator_tensor,
-    history_from_json,
     history_to_json,
     random_streams,
     reset_as_saved,
-    restore_random_streams,
+    resume_run,
+    run_tensors,
 )
-from trainer.config import check_ints, from_table
+from trainer.config import from_table
+from trainer.sparse_conv import GridForward
+
+if TYPE_CHECKING:
+    from trainer.restarts import RestartRule
 
 AnnealUnit = Literal["episodes", "env_steps", "updates"]
 
@@ -232,54 +234,6 @@ def init_network(spec: NetworkSpec, seed: int) -> Any:
         nn.init.orthogonal_(net.output.weight, 0.01 if name == "policy" else 1.0)
         nn.init.zeros_(net.output.bias)
     return module
-
-
-class GridForward:
-    """PPO's minibatch forward for the paper's grid networks, the module's function computed faster.
-
-    The policy's and the value network's first 3×3 convolutions run as one (their filters
-    concatenated) from the rollout's non-zero cells (:class:`trainer.sparse_conv.SparseConvolution`);
-    the layers after it are the modules' own. Gradients reach the same parameters, so the trained
-    module and its artifact are what the plain forward would give, up to float rounding.
-    """
-
-    def __init__(self, module: Any, observations: np.ndarray) -> None:
-        from trainer.sparse_conv import SparseConvolution
-
-        self.policy, self.value = module.nets["policy"], module.nets["value"]
-        self.conv = SparseConvolution(observations, self.policy.conv.kernel_size[0])
-
-    @classmethod
-    def build(cls, module: Any, observations: np.ndarray) -> GridForward | None:
-        """The fast forward if ``module`` is a policy/value pair with the same first convolution."""
-        nets = getattr(module, "nets", {})
-        if set(nets) != {"policy", "value"} or observations.ndim != 4:
-            return None
-        convs = [nets[name].conv for name in ("policy", "value")]
-        if any(c is None for c in convs):
-            return None
-        p, v = convs
-        k = p.kernel_size[0]
-        if (p.weight.shape != v.weight.shape or p.kernel_size != (k, k) or p.padding != (k // 2, k // 2)
-                or p.padding != v.padding or p.stride != (1, 1) or v.stride != (1, 1)
-                or p.dilation != (1, 1) or v.dilation != (1, 1) or p.groups != 1 or v.groups != 1):
-            return None
-        return cls(module, observations)
-
-    def __call__(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
-        policy, value = self.policy, self.value
-        weight = torch.cat([policy.conv.weight, value.conv.weight])
-        bias = torch.cat([policy.conv.bias, value.conv.bias])
-        # One activation over both networks' feature maps (they share the spec's activation):
-        # one call instead of two on strided halves (docs/training.md, "Speed").
-        features = policy.act(self.conv(idx, weight, bias)).reshape(len(idx), 2, -1)
-        out = {}
-        for i, (name, net) in enumerate((("policy", policy), ("value", value))):
-            h = features[:, i]
-            for layer in net.hidden:
-                h = net.act(layer(h))
-            out[name] = net.output(h)
-        return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -475,52 +429,6 @@ class TrainResult:
 ProgressCallback = Callable[[dict[str, float]], None]
 
 
-@dataclass(frozen=True)
-class RestartRule:
-    """When a run is abandoned and started over with another seed (a plan's ``restart`` table).
-
-    A run whose completion rate over the ``window`` episodes up to episode ``by_episode`` is below
-    ``min_completion`` is stopped there; attempt k (0-based) trains with seed ``seed + 1000·k``, and
-    the last of ``attempts`` always runs its whole budget. The rule only reads the episode log, so
-    an attempt it keeps is bit-identical to the same seed's run without it. This is the usual remedy
-    for PPO's seed lottery on sparse rewards (a right-room recipe that never once delivers in 10000
-    episodes, while the same recipe delivers by episode 1600 with another trajectory).
-    """
-
-    by_episode: int
-    """The episode at which the completion rate is checked."""
-    min_completion: float
-    """An attempt below this completion rate over the window is abandoned."""
-    window: int = 500
-    """How many episodes up to ``by_episode`` the rate is taken over."""
-    attempts: int = 3
-    """At most this many runs; the last one is never abandoned."""
-
-    def __post_init__(self) -> None:
-        check_ints(self, "restart", ("by_episode", "window", "attempts"))
-        if self.window > self.by_episode:
-            raise ValueError(f"restart.window ({self.window}) must not exceed restart.by_episode "
-                             f"({self.by_episode})")
-        rate = self.min_completion
-        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0.0 < rate <= 1.0:
-            raise ValueError(f"restart.min_completion must be a number in (0, 1], got {rate!r}")
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> RestartRule:
-        """A rule from a plan's ``restart`` table; unknown keys are an error naming them."""
-        return from_table(cls, values, "restart")
-
-    def window_completion(self, completed: list[bool]) -> float | None:
-        """The completion rate the rule judges, once ``by_episode`` episodes have finished."""
-        if len(completed) < self.by_episode:
-            return None
-        return float(np.mean(completed[self.by_episode - self.window:self.by_episode]))
-
-    def seed(self, seed: int, attempt: int) -> int:
-        """The training seed of attempt ``attempt`` of a job seeded ``seed``."""
-        return seed + 1000 * attempt
-
-
 def train(
     env: LearnerEnv,
     spec: dict[str, Any],
@@ -562,7 +470,7 @@ def train(
         start = time.perf_counter()
         saved = checkpoint.load() if checkpoint is not None else None
         if saved is not None and saved.state.get("seed") == seed and "runner" in saved.state:
-            history, resumed = _resume(saved, module, optimizer, generator, runner)
+            history, resumed = resume_run(saved, module, optimizer, generator, runner)
             start -= saved.state["wall_time_s"]
         last_save = time.perf_counter()
         while len(runner.log.returns) < episodes:
@@ -592,7 +500,7 @@ def train(
             if checkpoint is not None and time.perf_counter() - last_save >= checkpoint.every_s \
                     and len(runner.log.returns) < episodes and runner.resume_streams is not None:
                 state, tensors = runner.state()
-                tensors |= _module_tensors(module, optimizer, generator)
+                tensors |= run_tensors(module, optimizer, generator)
                 checkpoint.save({"seed": seed, "runner": state, "history": history_to_json(history),
                                  "resumed": resumed, "wall_time_s": time.perf_counter() - start,
                                  **(checkpoint_extra or {})}, tensors)
@@ -604,82 +512,3 @@ def train(
         torch.set_num_threads(threads)
     return TrainResult(module.eval(), parsed.to_json(), runner.log, history, runner.env_steps, wall,
                        abandoned, resumed)
-
-
-def _module_tensors(module: Any, optimizer: torch.optim.Optimizer,
-                    generator: torch.Generator) -> dict[str, torch.Tensor]:
-    """A run's networks, Adam's per-parameter state and its minibatch generator, as tensors."""
-    tensors = {f"module.{name}": t for name, t in module.state_dict().items()}
-    for index, values in optimizer.state_dict()["state"].items():
-        tensors |= {f"optimizer.{index}.{key}": t for key, t in values.items()}
-    return tensors | {"generator": generator_tensor(generator)}
-
-
-def _resume(saved: Saved, module: Any, optimizer: torch.optim.Optimizer, generator: torch.Generator,
-            runner: _Runner) -> tuple[list[dict[str, float]], list[dict[str, Any]]]:
-    """Load a save into a freshly built run; (history, resumed records)."""
-    t = saved.tensors
-    module.load_state_dict({k[len("module."):]: v for k, v in t.items() if k.startswith("module.")})
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, value in t.items():
-        if key.startswith("optimizer."):
-            _, index, name = key.split(".", 2)
-            state.setdefault(int(index), {})[name] = value
-    optimizer.load_state_dict({"state": state, "param_groups": optimizer.state_dict()["param_groups"]})
-    generator.set_state(t["generator"])
-    runner.resume(saved.state["runner"], t)
-    resumed = [*saved.state.get("resumed", []),
-               {"episode": len(runner.log.returns), "env_steps": runner.env_steps,
-                "saved_by": saved.state.get("writer", "")}]
-    return history_from_json(saved.state["history"]), resumed
-
-
-def train_with_restarts(
-    env: LearnerEnv,
-    spec: dict[str, Any],
-    config: PPOConfig,
-    *,
-    episodes: int,
-    seed: int,
-    rule: RestartRule | None,
-    progress: ProgressCallback | None = None,
-    checkpoint: Checkpoint | None = None,
-) -> tuple[TrainResult, list[dict[str, Any]]]:
-    """:func:`train`, started over under ``rule`` (none: one run); (kept run, every attempt's record).
-    With ``checkpoint``, a stopped job resumes in the attempt it was in."""
-    saved = checkpoint.load() if checkpoint is not None else None
-    first = int(saved.state.get("attempt", 0)) if saved is not None else 0
-    attempts: list[dict[str, Any]] = list(saved.state.get("attempts", [])) if saved is not None else []
-    count = rule.attempts if rule is not None else 1
-    if saved is not None and "runner" not in saved.state and "env_streams" in saved.state:
-        # A marker between attempts: the env's streams as the abandoned attempt left them (a
-        # partner's sampler goes on across attempts). One reset makes the lazily made ones exist.
-        env.reset(seed=seed)
-        restore_random_streams(env, saved.state["env_streams"])
-    for attempt in range(min(first, count - 1), count):
-        attempt_seed = rule.seed(seed, attempt) if rule is not None else seed
-        last = attempt == count - 1
-        report = progress
-        if rule is not None and progress is not None:
-            def report(stats: dict[str, float], attempt: int = attempt) -> None:
-                progress(stats | {"attempt": float(attempt + 1)})
-        result = train(env, spec, config, episodes=episodes, seed=attempt_seed, progress=report,
-                       abandon_below=None if last else rule, checkpoint=checkpoint,
-                       checkpoint_extra={"attempt": attempt, "attempts": list(attempts)})
-        record: dict[str, Any] = {
-            "attempt": attempt, "seed": attempt_seed, "episodes": len(result.episodes.returns),
-            "env_steps": result.env_steps, "wall_time_s": round(result.wall_time_s, 3),
-            "abandoned": result.abandoned,
-        }
-        if rule is not None:
-            record["window_completion"] = rule.window_completion(result.episodes.completed)
-        attempts.append(record)
-        if not result.abandoned:
-            return result, attempts
-        if checkpoint is not None:  # a stop before the next attempt's first save resumes there
-            checkpoint.save({"attempt": attempt + 1, "attempts": list(attempts),
-                             "env_streams": random_streams(env)})
-        if progress is not None:
-            progress({"episodes": float(record["episodes"]), "attempt": float(attempt + 1),
-                      "abandoned": 1.0, "window_completion": float(record["window_completion"])})
-    raise AssertionError("the last attempt is never abandoned")

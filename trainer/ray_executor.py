@@ -1,6 +1,6 @@
 """Running a plan's jobs as Ray tasks (``coexist train PLAN --ray-address ADDR|local``).
 
-:class:`RayExecutor` has the shape of the other executors in ``trainer.plan`` (``submit`` →
+:class:`RayExecutor` has the shape of the other executors in ``trainer.executors`` (``submit`` →
 ``concurrent.futures.Future``, ``poll_progress``, ``shutdown``), so the scheduler, the dependency
 graph and the resume logic are the same ones the local executors use: ``run_plan`` submits a job
 only once the jobs it reads have registered their versions.

@@ -44,7 +44,7 @@ from trainer.evaluate import (
     trained_world,
 )
 from trainer.independent import PARTNER_ALIAS
-from trainer.plan import code_revision
+from trainer.runner import code_revision
 
 FORMAT = "coexist.results/1"
 EPISODES_PER_SEED = 300

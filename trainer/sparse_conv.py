@@ -15,9 +15,14 @@ is that dense call, for the tests. On cooking's 27 × 9 × 7 views a 2,048-step 
 14–25% less time than with the dense kernels, and the cooking training speed against
 Stable-Baselines3 went from 1.7× to 2.0× (``benchmarks/results/train.json``; ``docs/training.md``,
 "Speed").
+
+:class:`GridForward` is the PPO update's forward of the paper's grid networks built on it: the
+policy's and the value network's first convolutions as one sparse one, the rest the modules' own.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import torch
@@ -132,3 +137,48 @@ class StackedSparseConvolution:
         return dynamic.reshape(k, batch, out_channels, height, width) \
             + static.reshape(k, 1, out_channels, height, width)
 
+
+class GridForward:
+    """PPO's minibatch forward for the paper's grid networks, the module's function computed faster.
+
+    The policy's and the value network's first 3×3 convolutions run as one (their filters
+    concatenated) from the rollout's non-zero cells (:class:`SparseConvolution`);
+    the layers after it are the modules' own. Gradients reach the same parameters, so the trained
+    module and its artifact are what the plain forward would give, up to float rounding.
+    """
+
+    def __init__(self, module: Any, observations: np.ndarray) -> None:
+        self.policy, self.value = module.nets["policy"], module.nets["value"]
+        self.conv = SparseConvolution(observations, self.policy.conv.kernel_size[0])
+
+    @classmethod
+    def build(cls, module: Any, observations: np.ndarray) -> GridForward | None:
+        """The fast forward if ``module`` is a policy/value pair with the same first convolution."""
+        nets = getattr(module, "nets", {})
+        if set(nets) != {"policy", "value"} or observations.ndim != 4:
+            return None
+        convs = [nets[name].conv for name in ("policy", "value")]
+        if any(c is None for c in convs):
+            return None
+        p, v = convs
+        k = p.kernel_size[0]
+        if (p.weight.shape != v.weight.shape or p.kernel_size != (k, k) or p.padding != (k // 2, k // 2)
+                or p.padding != v.padding or p.stride != (1, 1) or v.stride != (1, 1)
+                or p.dilation != (1, 1) or v.dilation != (1, 1) or p.groups != 1 or v.groups != 1):
+            return None
+        return cls(module, observations)
+
+    def __call__(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        policy, value = self.policy, self.value
+        weight = torch.cat([policy.conv.weight, value.conv.weight])
+        bias = torch.cat([policy.conv.bias, value.conv.bias])
+        # One activation over both networks' feature maps (they share the spec's activation):
+        # one call instead of two on strided halves (docs/training.md, "Speed").
+        features = policy.act(self.conv(idx, weight, bias)).reshape(len(idx), 2, -1)
+        out = {}
+        for i, (name, net) in enumerate((("policy", policy), ("value", value))):
+            h = features[:, i]
+            for layer in net.hidden:
+                h = net.act(layer(h))
+            out[name] = net.output(h)
+        return out

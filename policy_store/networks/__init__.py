@@ -11,11 +11,10 @@
   Runtime, and the choice between the two.
 
 Every forward is tested against the torch module. Two forwards live with their training code
-instead, because they exist only to compute gradients the way one algorithm needs them:
-PPO's minibatch forward of grid networks (``trainer.ppo.GridForward`` over
-``trainer.sparse_conv``) and GPL's graph network (``trainer.gpl.network``), a baseline the
-service never serves. The paper's choice of sizes (``paper_spec``) is the trainer's
-(:mod:`trainer.architecture`).
+instead, because they exist only to compute gradients the way one algorithm needs them: PPO's
+minibatch forward of grid networks (``trainer.sparse_conv.GridForward``) and GPL's graph network
+(``trainer.gpl.network``), a baseline the service never serves. The paper's choice of sizes
+(``paper_spec``) is the trainer's (:mod:`trainer.architecture`).
 
 This package imports only ``policy_store.errors``, numpy and (lazily, where a forward needs it)
 torch and onnxruntime; ``import policy_store.networks`` itself imports neither.

@@ -7,7 +7,9 @@ from pathlib import Path
 
 from experiments.evaluate_training import evaluate_plan, main
 from policy_store.store import PolicyStore
-from trainer.plan import InlineExecutor, load_plan, run_plan
+from trainer.executors import InlineExecutor
+from trainer.plan import load_plan
+from trainer.runner import run_plan
 
 TINY = Path(__file__).resolve().parents[2] / "trainer" / "plans" / "tiny.toml"
 

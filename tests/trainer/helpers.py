@@ -13,7 +13,8 @@ from policy_store.networks import init_tensors, parse_spec
 from policy_store.store import PolicyStore
 from trainer import envs
 from trainer.architecture import paper_spec
-from trainer.ppo import PPOConfig, RestartRule
+from trainer.ppo import PPOConfig
+from trainer.restarts import RestartRule
 
 SMALL = PPOConfig(rollout_steps=64, buffer_size=128, update_epochs=2, minibatch_size=32,
                   entropy_anneal_steps=20)

@@ -16,8 +16,11 @@ from policy_store.store import PolicyStore
 from tests.trainer.helpers import RULE, SMALL, SPEC, Coin
 from trainer.architecture import paper_spec
 from trainer.batched import StackedAdam, StackedNetworks, clip_per_seed, masked_ppo_loss, train_batched
-from trainer.plan import InlineExecutor, PlanError, batches, parse_plan, run_plan
-from trainer.ppo import PPOConfig, init_network, ppo_loss, train, train_with_restarts
+from trainer.executors import InlineExecutor
+from trainer.plan import PlanError, batches, parse_plan
+from trainer.ppo import PPOConfig, init_network, ppo_loss, train
+from trainer.restarts import train_with_restarts
+from trainer.runner import run_plan
 from trainer.views import task_view
 
 ROOT = Path(__file__).resolve().parents[2]

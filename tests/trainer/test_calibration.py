@@ -16,7 +16,9 @@ from policy_store.store import PolicyStore
 from trainer import envs
 from trainer.architecture import paper_spec
 from trainer.calibration import CalibrationConfig, calibrate_critic, fit_value, record_partner_returns
-from trainer.plan import InlineExecutor, PlanError, load_plan, parse_plan, run_plan
+from trainer.executors import InlineExecutor
+from trainer.plan import PlanError, load_plan, parse_plan
+from trainer.runner import run_plan
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "trainer" / "plans" / "tiny.toml"

@@ -12,7 +12,8 @@ import pytest
 from tests.trainer.helpers import RULE, SPEC, Coin
 from trainer.architecture import paper_spec
 from trainer.checkpoint import Checkpoint
-from trainer.ppo import PPOConfig, TrainResult, train, train_with_restarts
+from trainer.ppo import PPOConfig, TrainResult, train
+from trainer.restarts import train_with_restarts
 from trainer.views import interaction_view, task_view
 
 SMALL = PPOConfig(rollout_steps=64, buffer_size=128, update_epochs=2, minibatch_size=32,
@@ -121,7 +122,9 @@ def test_restarts_resume_in_the_attempt_they_were_in(tmp_path: Path) -> None:
 
 def test_plan_jobs_save_beside_the_run_and_clear_up(tmp_path: Path) -> None:
     from policy_store.store import PolicyStore
-    from trainer.plan import InlineExecutor, load_plan, run_plan
+    from trainer.executors import InlineExecutor
+    from trainer.plan import load_plan
+    from trainer.runner import run_plan
 
     root = Path(__file__).resolve().parents[2]
     url = f"sqlite:///{tmp_path}/s.sqlite"
@@ -152,7 +155,9 @@ def test_a_plans_seed_batch_saves_a_checkpoint_per_seed(tmp_path: Path) -> None:
     import tomllib
 
     from policy_store.store import PolicyStore
-    from trainer.plan import InlineExecutor, parse_plan, run_plan
+    from trainer.executors import InlineExecutor
+    from trainer.plan import parse_plan
+    from trainer.runner import run_plan
 
     root = Path(__file__).resolve().parents[2]
     raw = tomllib.loads((root / "trainer" / "plans" / "tiny.toml").read_text())

@@ -17,6 +17,7 @@ from policy_store.networks.numpy_forward import FastNetwork
 from policy_store.store import PolicyStore
 from trainer.architecture import paper_spec
 from trainer.evaluate import Scenario, evaluate
+from trainer.executors import InlineExecutor
 from trainer.gpl import (
     GPLActor,
     GPLConfig,
@@ -31,7 +32,8 @@ from trainer.gpl import (
     teammate_actions,
     train_gpl,
 )
-from trainer.plan import InlineExecutor, parse_plan, run_plan
+from trainer.plan import parse_plan
+from trainer.runner import run_plan
 
 TINY = {"field_size": 5, "food_count": 1, "max_steps": 25, "max_food_level": 1, "max_player_level": 1}
 SMALL_NET = {"encoder_hidden": (64,), "type_dim": 32, "utility_hidden": (32,), "model_hidden": (32,),

@@ -14,17 +14,9 @@ from typing import Any
 import pytest
 
 from policy_store.store import PolicyStore
-from trainer.plan import (
-    Executor,
-    InlineExecutor,
-    LocalExecutor,
-    PlanError,
-    PlanReport,
-    load_plan,
-    parse_plan,
-    run_plan,
-    select_jobs,
-)
+from trainer.executors import Executor, InlineExecutor, LocalExecutor
+from trainer.plan import PlanError, load_plan, parse_plan, select_jobs
+from trainer.runner import PlanReport, run_plan
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "trainer" / "plans" / "tiny.toml"

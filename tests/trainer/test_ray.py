@@ -10,7 +10,9 @@ from typing import Any
 import pytest
 
 from policy_store.store import PolicyStore
-from trainer.plan import InlineExecutor, parse_plan, run_plan
+from trainer.executors import InlineExecutor
+from trainer.plan import parse_plan
+from trainer.runner import run_plan
 
 ray = pytest.importorskip("ray")
 

@@ -12,8 +12,11 @@ import pytest
 
 from policy_store.store import PolicyStore
 from tests.trainer.helpers import RULE, SMALL, SPEC, Coin
-from trainer.plan import InlineExecutor, PlanError, load_plan, parse_plan, run_plan
-from trainer.ppo import RestartRule, train, train_with_restarts
+from trainer.executors import InlineExecutor
+from trainer.plan import PlanError, load_plan, parse_plan
+from trainer.ppo import train
+from trainer.restarts import RestartRule, train_with_restarts
+from trainer.runner import run_plan
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "trainer" / "plans" / "tiny.toml"

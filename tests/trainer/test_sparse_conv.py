@@ -8,8 +8,8 @@ import torch
 
 from policy_store.networks import parse_spec
 from trainer.architecture import paper_spec
-from trainer.ppo import GridForward, PPOConfig, Rollout, init_network, update
-from trainer.sparse_conv import SparseConvolution, dense_reference
+from trainer.ppo import PPOConfig, Rollout, init_network, update
+from trainer.sparse_conv import GridForward, SparseConvolution, dense_reference
 
 
 def _observations(n: int, shape: tuple[int, int, int], seed: int) -> np.ndarray:
