@@ -128,6 +128,7 @@ def results_command(
     from policy_store.store import PolicyStore
     from policy_store.zoo import import_zoo
     from trainer import results as paper
+    from trainer import verdicts as report
 
     try:
         keys: list[str] = []
@@ -157,7 +158,7 @@ def results_command(
             if not written:
                 raise ValueError(f"the store can play none of {', '.join(keys)}: it needs their "
                                  "environment's policies for two or more training seeds")
-        verdicts = paper.render(figures_dir, out)
+        verdicts = report.render(figures_dir, out)
     except (ValueError, StoreError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from service.cli import app
 from trainer import results as paper
 from trainer import stats
+from trainer import verdicts as report
 from trainer.evaluate import (
     Scenario,
     _World,
@@ -91,33 +92,33 @@ def test_verdicts_come_from_the_tests_over_training_seeds() -> None:
                  and c.a == "entropy" and c.b == "joint")
     ahead = _figures({"entropy": {"team_reward": [40.0, 41.0, 39.5, 40.5, 40.2]},
                       "joint": {"team_reward": [17.0, 18.0, 16.0, 17.5, 19.0]}})
-    v = paper.judge(claim, ahead)
+    v = report.judge(claim, ahead)
     assert v.verdict == stats.REPRODUCED and v.test is not None and v.test["p"] < 1e-4
     assert v.a is not None and v.a["n"] == 5 and v.seeds == 5
     behind = _figures({"entropy": {"team_reward": [17.0, 18.0, 16.0, 17.5, 19.0]},
                        "joint": {"team_reward": [40.0, 41.0, 39.5, 40.5, 40.2]}})
-    assert paper.judge(claim, behind).verdict == stats.REVERSED
+    assert report.judge(claim, behind).verdict == stats.REVERSED
     noise = _figures({"entropy": {"team_reward": [10.0, 30.0, 20.0, 25.0, 15.0]},
                       "joint": {"team_reward": [18.0, 22.0, 19.0, 21.0, 20.0]}})
-    assert paper.judge(claim, noise).verdict == stats.NOT_REPRODUCED
-    assert paper.judge(claim, None).verdict == stats.NOT_MEASURED
+    assert report.judge(claim, noise).verdict == stats.NOT_REPRODUCED
+    assert report.judge(claim, None).verdict == stats.NOT_MEASURED
     missing = _figures({"entropy": {"team_reward": [1.0] * 5}},
                        missing_methods={"joint": "cooking/joint/x has no version of training seed 2"})
-    v = paper.judge(claim, missing)
+    v = report.judge(claim, missing)
     assert v.verdict == stats.NOT_MEASURED and "training seed 2" in v.why
     # Equivalence within 5 points of completion: a 1-point gap with little noise holds, 20 points not.
     tie = next(c for c in paper.CLAIMS if c.metric == "focal_completed" and c.expected == "equal"
                and c.scenario == "particle-2")
     near = _figures({"entropy": {"focal_completed": [0.90, 0.91, 0.89, 0.90, 0.92]},
                      "task": {"focal_completed": [0.91, 0.92, 0.90, 0.91, 0.91]}})
-    assert paper.judge(tie, near).verdict == stats.REPRODUCED
+    assert report.judge(tie, near).verdict == stats.REPRODUCED
     far = _figures({"entropy": {"focal_completed": [0.70, 0.71, 0.69, 0.70, 0.72]},
                     "task": {"focal_completed": [0.91, 0.92, 0.90, 0.91, 0.91]}})
-    assert paper.judge(tie, far).verdict == stats.NOT_REPRODUCED
+    assert report.judge(tie, far).verdict == stats.NOT_REPRODUCED
     # A tie within 1% of a zero mean has no margin to test.
     relative = next(c for c in paper.CLAIMS if c.relative and c.scenario == "particle-2")
     zero = _figures({relative.a: {"team_reward": [0.1, -0.1, 0.0]}, relative.b: {"team_reward": [0.0] * 3}})
-    v = paper.judge(relative, zero)
+    v = report.judge(relative, zero)
     assert v.verdict == stats.NOT_MEASURED and "mean is 0" in v.why
 
 
@@ -144,7 +145,7 @@ def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> 
     assert [sum(h) for h in hits] == [3 * 50] * 3  # one guess a step, 50 steps, 3 episodes a seed
 
     out = tmp_path / "docs" / "results.md"
-    verdicts = paper.render(figures, out)
+    verdicts = report.render(figures, out)
     assert len(verdicts) == len(paper.CLAIMS)
     text = out.read_text()
     by_scenario = {v.claim.scenario for v in verdicts if v.verdict != stats.NOT_MEASURED}
@@ -203,7 +204,7 @@ def test_fig5_tests_the_training_curves_of_every_seed(tmp_path: Path) -> None:
     assert task["goals"] == 2 and task["seeds"] == 3 and len(task["curve_per_seed"][0]) == 20
     # seed 1: episodes 0-1 average 0.01 + 0.05, episodes 18-19 average 0.01 + 1.85
     assert task["first_tenth"][1] == pytest.approx(0.06) and task["last_tenth"][1] == pytest.approx(1.86)
-    verdicts = {v.claim.metric: v for v in paper.render(figures, tmp_path / "docs" / "results.md")
+    verdicts = {v.claim.metric: v for v in report.render(figures, tmp_path / "docs" / "results.md")
                 if v.claim.scenario == "training-particle"}
     assert verdicts["task_return"].verdict == stats.REPRODUCED
     assert verdicts["interaction_return"].verdict == stats.NOT_REPRODUCED
