@@ -5,6 +5,11 @@ one transaction; a registration that dies half-way leaves at most an unreference
 version without its artifact. Version numbers are allocated under a lock on the policy row
 (PostgreSQL ``SELECT ... FOR UPDATE``; SQLite takes its database write lock up front) and the
 ``(policy, number)`` unique constraint backs that up with a bounded retry.
+
+One module for one class: :class:`PolicyStore` is the store's whole API, and its methods share the
+session, locking and audit helpers below it; split, a reader would lose the transaction boundaries
+that are the point of the file. Rows are in ``models``, entities in ``entities``, artifacts in
+``artifacts``.
 """
 
 from __future__ import annotations

@@ -13,13 +13,16 @@ Loaded policies live in an LRU cache bounded by bytes. A background poller re-re
 table every ``reload_interval_s``; when an alias moved, the new version is loaded (and the stack
 rebuilt) first and swapped in after, so requests in flight finish on what they started with and
 none fails. Replicas sharing a PostgreSQL store each poll it, so all follow within the interval.
+
+The request checks are in :mod:`service.checks`, the tensor work and blending in
+:mod:`service.steps`; what stays here (about 560 lines) is resolution, the cache and the poller,
+which share the engine's lock and its alias table.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import random
 import threading
 import time
@@ -34,9 +37,20 @@ import torch
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
 from policy_store.networks.backends import Stack, make_stack, resolve_backend
-from policy_store.store import INT_MAX, LoadedPolicy, PolicyStore
+from policy_store.store import LoadedPolicy, PolicyStore
 from service import steps
 from service.blending import Mode
+from service.checks import (
+    MODES,
+    EnvInfo,
+    beliefs,
+    check_alias,
+    check_ids,
+    check_mode,
+    check_pins,
+    check_vector,
+    interaction_views,
+)
 from service.config import ServiceSettings
 from service.errors import (
     InvalidRequestError,
@@ -45,7 +59,7 @@ from service.errors import (
     UnavailableError,
     from_store_error,
 )
-from service.schema import ActRequest, ActResponse, OtherAgent
+from service.schema import ActRequest, ActResponse
 
 log = logging.getLogger("coexist.engine")
 
@@ -56,8 +70,6 @@ class StoreNeeded(Exception):
 
 MAX_FOLLOWED_ALIASES = 4096
 """Most (policy, alias) pairs the engine follows; what requests name beyond it is forgotten first."""
-GOAL_PROBS_TOLERANCE = 1e-3
-MAX_ID_LENGTH = 128
 _MISSING = object()  # an alias (or policy) that does not exist — cached too, and re-polled
 _DEPRECATED = object()  # an alias pointing at a deprecated version
 
@@ -136,33 +148,6 @@ class _InteractionSet:
     """Whether the stack covers every goal of the environment in its order (no column picking)."""
 
 
-@dataclass(frozen=True)
-class _EnvInfo:
-    """What a step needs of an environment's declaration, worked out once."""
-
-    name: str
-    goals: tuple[str, ...]
-    index: dict[str, int]
-    action_count: int
-    task_shape: tuple[int, ...]
-    interaction_shape: tuple[int, ...]
-    interaction_size: int
-    gi_steps: int
-    gi_step_shape: tuple[int, ...]
-    gi_step_size: int
-
-    @classmethod
-    def of(cls, env: Environment) -> _EnvInfo:
-        shapes = env.observation_shapes
-        gi = tuple(shapes["goal_inference"])
-        inter = tuple(shapes["interaction"])
-        return cls(name=env.name, goals=tuple(env.goals),
-                   index={g: i for i, g in enumerate(env.goals)}, action_count=env.action_count,
-                   task_shape=tuple(shapes["task"]), interaction_shape=inter,
-                   interaction_size=math.prod(inter), gi_steps=gi[0], gi_step_shape=gi[1:],
-                   gi_step_size=math.prod(gi[1:]))
-
-
 class Engine:
     """Serves blended action distributions from the policies of a store."""
 
@@ -178,7 +163,7 @@ class Engine:
         self.stats = EngineStats()
         self._cache = ByteLRU(self.settings.cache_bytes, self.stats)
         self._envs: dict[str, Environment] = {}
-        self._infos: dict[str, _EnvInfo] = {}
+        self._infos: dict[str, EnvInfo] = {}
         self._aliases_ok: set[str] = set()  # alias names already checked (a request names one)
         self._aliases: dict[tuple[str, str], Any] = {}
         self._local = threading.local()  # no_store: act_cached is running in this thread
@@ -309,9 +294,9 @@ class Engine:
         """Check one request against its environment and resolve (and load) what it needs."""
         env = self.environment(req.env)
         info = self._info(env)
-        mode = _MODES.get(req.mode) if isinstance(req.mode, str) else None
+        mode = MODES.get(req.mode) if isinstance(req.mode, str) else None
         if mode is None:
-            mode = _mode(req.mode)
+            mode = check_mode(req.mode)
         goals = info.goals
         if not isinstance(req.goal, str) or req.goal not in info.index:
             raise InvalidRequestError(
@@ -322,19 +307,19 @@ class Engine:
             raise InvalidRequestError(
                 f"at most {self.settings.max_others} other agents per request, got {len(others)}",
                 "others")
-        _check_ids(others)
+        check_ids(others)
         seed = req.seed
         if seed is not None and (type(seed) is not int or not 0 <= seed < 2**63):  # checked greedy too
             raise InvalidRequestError("seed must be a non-negative 63-bit integer", "seed")
         alias = self._alias(req.alias or self.settings.default_alias)
-        pins = _pins(req.versions, goals)
+        pins = check_pins(req.versions, goals)
 
         task_ref = self._ref(PolicyId(env.name, PolicyKind.TASK, req.goal), alias, pins.get("task"),
                              "versions.task" if "task" in pins else "goal")
         task = self._single(task_ref, "policy")
         versions: dict[str, Any] = {"task": task_ref}
 
-        goal_probs, inferred, histories = _beliefs(info, others)
+        goal_probs, inferred, histories = beliefs(info, others)
         gi = None
         if inferred:
             gi_ref = self._ref(PolicyId(env.name, PolicyKind.GOAL_INFERENCE, ""), alias,
@@ -352,7 +337,7 @@ class Engine:
         return steps.Step(request=req, goals=goals, actions=info.action_count, mode=mode,
                           others=others, task=task, observation=obs[None], goal_probs=goal_probs,
                           inferred=inferred, gi=gi, histories=histories if gi is not None else None,
-                          interaction=iset, views=_views(info, others), versions=versions,
+                          interaction=iset, views=interaction_views(info, others), versions=versions,
                           skipped=skipped)
 
     # -- resolution and loading --------------------------------------------------------------
@@ -376,16 +361,16 @@ class Engine:
             self._envs[name] = env
         return env
 
-    def _info(self, env: Environment) -> _EnvInfo:
+    def _info(self, env: Environment) -> EnvInfo:
         info = self._infos.get(env.name)
         if info is None:
-            info = self._infos[env.name] = _EnvInfo.of(env)
+            info = self._infos[env.name] = EnvInfo.of(env)
         return info
 
     def _alias(self, value: str) -> str:
         if value in self._aliases_ok:
             return value
-        checked = _alias(value)
+        checked = check_alias(value)
         if len(self._aliases_ok) < 1024:
             self._aliases_ok.add(checked)
         return checked
@@ -576,186 +561,3 @@ def json_key(obj: Any) -> str:
 
 def _show(value: Any) -> str:
     return "missing" if value is _MISSING else "deprecated" if value is _DEPRECATED else str(value)
-
-
-_MODES = {m.value: m for m in Mode}
-
-
-def _mode(value: str) -> Mode:
-    try:
-        return Mode(value)
-    except ValueError:
-        raise InvalidRequestError(
-            f"unknown mode {value!r}; known: {', '.join(m.value for m in Mode)}", "mode") from None
-
-
-def _alias(value: str) -> str:
-    try:
-        return check_name(value, "alias")
-    except store_errors.InvalidInputError as exc:
-        raise InvalidRequestError(str(exc), "alias") from None
-
-
-def check_vector(values: Any, shape: Sequence[int], field_name: str) -> np.ndarray:
-    """A finite float32 vector of exactly prod(shape) values."""
-    if type(values) is np.ndarray and values.dtype == np.float32 and values.ndim == 1:
-        arr = values  # an in-process caller's array, or the REST fast path's
-    else:
-        try:
-            arr = np.asarray(values, dtype=np.float32)
-        except (TypeError, ValueError):
-            raise InvalidRequestError(f"{field_name}: must be a list of numbers",
-                                      field_name) from None
-    want = math.prod(shape)
-    if arr.size != want or (arr.ndim != 1 and tuple(arr.shape) != tuple(shape)):
-        dims = "×".join(map(str, shape))
-        raise InvalidRequestError(
-            f"{field_name}: expected {want} values ({dims}, flat row-major), got {arr.size}",
-            field_name)
-    if not np.isfinite(arr).all():
-        raise InvalidRequestError(f"{field_name}: holds NaN or infinity", field_name)
-    return np.ascontiguousarray(arr.reshape(-1))
-
-
-def _beliefs(info: _EnvInfo, others: Sequence[OtherAgent]) -> tuple[np.ndarray, list[int], Any]:
-    """Each other agent's goal distribution as far as the request gives it, (n, G) float64;
-    the indices of those whose goal the GI model must infer, and their histories (k, steps·size)
-    float32 (None when there are none)."""
-    goals, index = info.goals, info.index
-    out = np.zeros((len(others), len(goals)))
-    inferred: list[int] = []
-    for i, o in enumerate(others):
-        given = (o.history is not None) + (o.goal is not None) + (o.goal_probs is not None)
-        if given != 1:
-            raise InvalidRequestError(
-                f"others[{i}]: give exactly one of history, goal or goal_probs "
-                f"(got {given})", f"others[{i}]")
-        if o.goal is not None:
-            k = index.get(o.goal) if isinstance(o.goal, str) else None
-            if k is None:
-                raise InvalidRequestError(
-                    f"others[{i}].goal: unknown goal {o.goal!r} for {info.name}",
-                    f"others[{i}].goal")
-            out[i, k] = 1.0
-        elif o.goal_probs is not None:
-            out[i] = _goal_vector(o.goal_probs, index, f"others[{i}].goal_probs")
-        else:
-            inferred.append(i)
-    if not inferred:
-        return out, inferred, None
-    steps, size = info.gi_steps, info.gi_step_size
-    # Fast path: every history converts as one block; a block that does not is checked agent
-    # by agent and step by step, so that the error names the agent and the step.
-    try:
-        block = np.asarray([others[i].history for i in inferred], dtype=np.float32)
-    except (TypeError, ValueError):
-        block = None
-    if (block is not None and block.size == len(inferred) * steps * size
-            and block.ndim >= 3 and block.shape[1] == steps and np.isfinite(block).all()):
-        return out, inferred, block.reshape(len(inferred), steps * size)
-    gi_shape = (steps, *info.gi_step_shape)
-    rows = [_history(others[i].history, gi_shape, f"others[{i}].history") for i in inferred]
-    return out, inferred, np.stack(rows)
-
-
-def _views(info: _EnvInfo, others: Sequence[OtherAgent]) -> np.ndarray:
-    """The others' interaction views as one (n, size) float32 block, each checked."""
-    size = info.interaction_size
-    if not others:
-        return np.zeros((0, size), dtype=np.float32)
-    try:
-        block = np.asarray([o.observation for o in others], dtype=np.float32)
-    except (TypeError, ValueError):
-        block = None
-    if (block is not None and block.size == len(others) * size
-            and (block.ndim == 2 or block.shape[1:] == info.interaction_shape)
-            and np.isfinite(block).all()):
-        return block.reshape(len(others), size)
-    return np.stack([check_vector(o.observation, info.interaction_shape, f"others[{i}].observation")
-                     for i, o in enumerate(others)])
-
-
-def _history(values: Any, gi_shape: Sequence[int], field_name: str) -> np.ndarray:
-    steps = gi_shape[0]
-    if values is None or len(values) != steps:
-        got = "none" if values is None else len(values)
-        raise InvalidRequestError(
-            f"{field_name}: expected the last {steps} observations, oldest first, got {got}",
-            field_name)
-    # Fast path: the steps convert as one block; only a block that fails is checked step by
-    # step, so the error names the step.
-    try:
-        block = np.asarray(values, dtype=np.float32).reshape(steps, -1)
-    except (TypeError, ValueError):
-        block = None
-    if block is not None and block.shape[1] == math.prod(gi_shape[1:]) and np.isfinite(block).all():
-        return block.reshape(-1)
-    return np.concatenate([check_vector(v, gi_shape[1:], f"{field_name}[{k}]")
-                           for k, v in enumerate(values)])
-
-
-def _goal_vector(probs: Mapping[str, float], index: Mapping[str, int], field_name: str
-                 ) -> list[float]:
-    """The caller's goal probabilities as a row in the environment's goal order, normalised."""
-    if not isinstance(probs, Mapping) or not probs:
-        raise InvalidRequestError(f"{field_name}: must map goals to probabilities", field_name)
-    row = [0.0] * len(index)
-    for goal, p in probs.items():
-        k = index.get(goal) if isinstance(goal, str) else None
-        if k is None:
-            raise InvalidRequestError(f"{field_name}: unknown goal {goal!r}", field_name)
-        if isinstance(p, bool) or not isinstance(p, int | float) or not math.isfinite(p) or p < 0:
-            raise InvalidRequestError(
-                f"{field_name}: probability of {goal!r} must be a finite number ≥ 0, got {p!r}",
-                field_name)
-        row[k] = float(p)
-    total = math.fsum(row)
-    if abs(total - 1.0) > GOAL_PROBS_TOLERANCE:
-        raise InvalidRequestError(f"{field_name}: probabilities sum to {total:.6g}, not 1",
-                                  field_name)
-    return [p / total for p in row]
-
-
-def _check_ids(others: Sequence[OtherAgent]) -> None:
-    seen: set[str] = set()
-    for i, o in enumerate(others):
-        if not isinstance(o.id, str) or not o.id or len(o.id) > MAX_ID_LENGTH:
-            raise InvalidRequestError(
-                f"others[{i}].id: must be a non-empty string of at most {MAX_ID_LENGTH} characters",
-                f"others[{i}].id")
-        if o.id in seen:
-            raise InvalidRequestError(f"others[{i}].id: duplicate id {o.id!r}", f"others[{i}].id")
-        seen.add(o.id)
-
-
-def _pins(versions: Mapping[str, Any] | None, goals: Sequence[str]) -> dict[str, Any]:
-    if versions is None:
-        return {}
-    if not isinstance(versions, Mapping):
-        raise InvalidRequestError("versions: must be an object", "versions")
-    unknown = set(versions) - {"task", "interaction", "goal_inference"}
-    if unknown:
-        raise InvalidRequestError(f"versions: unknown key(s) {sorted(unknown)}", "versions")
-    out: dict[str, Any] = {}
-    for key in ("task", "goal_inference"):
-        if versions.get(key) is not None:
-            out[key] = _version_number(versions[key], f"versions.{key}")
-    inter = versions.get("interaction")
-    if inter is not None:
-        if not isinstance(inter, Mapping):
-            raise InvalidRequestError("versions.interaction: must map goals to versions",
-                                      "versions.interaction")
-        for goal, number in inter.items():
-            if goal not in goals:
-                raise InvalidRequestError(f"versions.interaction: unknown goal {goal!r}",
-                                          "versions.interaction")
-            out.setdefault("interaction", {})[goal] = _version_number(
-                number, f"versions.interaction.{goal}")
-    return out
-
-
-def _version_number(value: Any, field_name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= INT_MAX:
-        raise InvalidRequestError(f"{field_name}: must be a version number from 1 to "
-                                  f"{INT_MAX}", field_name)
-    return value

@@ -69,3 +69,15 @@ def test_the_trainer_contracts_name_every_trainer_module_but_the_env_registry(co
     listed = {m for m in _forbidden(contract) if m.startswith("trainer.")}
     assert modules - listed == set(), f"add them to [{contract}] in .importlinter"
     assert listed - modules == set(), "these are gone: remove them from .importlinter"
+
+
+def test_the_trainer_may_use_only_the_service_clients() -> None:
+    # The contract lists what the trainer may not import; every service module is either there
+    # or one of the clients it may use.
+    service = TESTS.parent / "service"
+    modules = {f"service.{p.stem}" for p in service.glob("*.py") if p.stem != "__init__"}
+    modules |= {f"service.{p.parent.name}" for p in service.glob("*/__init__.py")}
+    clients = {"service.blending", "service.client", "service.errors", "service.schema", "service.grpc"}
+    forbidden = _forbidden("trainer-uses-the-service-clients")
+    assert modules - clients - forbidden == set(), "add them to .importlinter or to the clients here"
+    assert {m for m in forbidden if m.count(".") == 1} - modules == set(), "gone: remove them"

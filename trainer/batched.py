@@ -21,6 +21,9 @@ What stays per seed, so that a seed's result does not depend on which seeds shar
 its seed, as the unbatched trainer), its action and minibatch generators, its environment, rollout
 buffer, advantages, entropy schedule, restart rule and episode log. Each seed's result is a
 :class:`trainer.ppo.TrainResult`, registered as its own version.
+
+One module, as ``trainer/ppo.py`` is one: the batched rollout, update and loop mirror the
+unbatched ones part by part, and are read side by side with them.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ import torch
 from torch.nn import functional as F
 
 from policy_store.networks import NetworkSpec, build_loaded_module, parse_spec
-from policy_store.networks.numpy_forward import _im2col_index, sample_action
+from policy_store.networks.numpy_forward import im2col_index, sample_action
 from trainer.checkpoint import (
     Checkpoint,
     Saved,
@@ -122,7 +125,7 @@ class StackedNetworks:
         for name, net in spec.networks.items():
             if net.architecture == "conv_mlp":
                 c, h, w = spec.input_shape
-                self._index[name] = _im2col_index(c, h, w, net.conv_kernel)
+                self._index[name] = im2col_index(c, h, w, net.conv_kernel)
 
     def param(self, name: str) -> torch.Tensor:
         """Parameter ``name`` of every seed, ``(K, *shape)``, in ``flat``'s memory (its gradient in

@@ -22,7 +22,7 @@ import numpy as np
 from policy_store.networks import NetworkSpec, SubnetSpec, expected_tensors
 
 
-def _im2col_index(channels: int, height: int, width: int, kernel: int) -> np.ndarray:
+def im2col_index(channels: int, height: int, width: int, kernel: int) -> np.ndarray:
     """Indices into a flat zero-padded (C, H+2p, W+2p) input giving the (C·k·k, H·W) patch matrix.
 
     Row order (c, ky, kx) matches the layout of a torch conv weight reshaped to (out, C·k·k).
@@ -71,7 +71,7 @@ class FastNetwork:
                 k = net.conv_kernel
                 conv_w = t("conv.weight").reshape(net.conv_channels, c * k * k)
                 conv_b = t("conv.bias")
-                index = _im2col_index(c, h, w, k)
+                index = im2col_index(c, h, w, k)
                 padded = np.zeros((c, h + 2 * (k // 2), w + 2 * (k // 2)), dtype=np.float32)
             layers = [*(f"hidden.{i}" for i in range(len(net.hidden))), "output"]
             self._nets[name] = _FastSubnet(

@@ -31,7 +31,8 @@ from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
 from service.auth import Authenticator
-from service.engine import Engine, check_vector
+from service.checks import check_vector
+from service.engine import Engine
 from service.errors import InvalidRequestError, ServiceError
 from service.grpc import registry
 from service.grpc._generated.coexist.v1 import inference_pb2 as pb

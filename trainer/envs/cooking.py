@@ -9,6 +9,10 @@ delivered on a delivery square.
 The world state lives in small integer tables (one entry per cell and per agent) and in a float32
 layer stack that every interaction updates in place, so a step costs a few dozen Python operations
 and one array copy per observation.
+
+The rules of the kitchen are one module on purpose: a step resolves moves, hand-overs, chopping,
+plating and delivery in a fixed order that docs/env-cooking.md gives, and the code reads in that
+order against it.
 """
 
 from __future__ import annotations

@@ -14,6 +14,9 @@ wrapper adds what the framework needs and works around three traps of 2.0.0:
 One goal, ``collect_food``: LBF is cooperative, every agent wants the field cleared. The interaction
 reward — the food the *other* agents load — is in ``info[agent]["food_others"]``. Full reference:
 ``docs/env-foraging.md``.
+
+One module for one environment (its wrapper, views, rewards and food-level rule), so the whole of
+what coexist changes about lbforaging is read in one place.
 """
 
 from __future__ import annotations

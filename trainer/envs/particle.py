@@ -10,6 +10,8 @@ the goal area shrunk to half its width and half its height about its centre. Age
 
 with ``d`` the Euclidean distance to an axis-aligned rectangle (0 inside it). So the others can help
 agent ``i`` by moving into its preferred area. The full reference: ``docs/env-particle.md``.
+
+One module for one environment (dynamics, goal areas, rewards, views), read against its reference.
 """
 
 from __future__ import annotations
