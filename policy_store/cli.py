@@ -1,4 +1,12 @@
-"""`coexist store ...`: the policy store from the command line (a local store, by URL)."""
+"""`coexist store ...`: administering a store on this machine (a local store, by URL).
+
+The division between the operator commands: ``coexist store`` is what only the machine that holds
+the store does — migrate its schema, verify its artifacts, export and import zoos, register
+environments — and ``coexist policies`` (``service/policies_cli.py``) is the everyday work on
+policies, the same on a local store or, with ``--url``, on a service. The store's own spellings of
+the policy commands (list, show, register, alias, deprecate, audit) still work for this release,
+with a deprecation warning naming the ``coexist policies`` command.
+"""
 
 from __future__ import annotations
 
@@ -19,14 +27,21 @@ if TYPE_CHECKING:
     from policy_store.store import PolicyStore
 
 app = typer.Typer(
-    help="The policy store: migrate, list, register, alias, deprecate, verify.",
+    help="Administer a store on this machine: migrate, verify, export and import zoos, environments. "
+         "Policies (list, upload, promote, deprecate, audit) are `coexist policies`.",
     no_args_is_help=True,
 )
 envs_app = typer.Typer(help="Environments: list (default) or register.")
-alias_app = typer.Typer(help="Aliases of a policy: set (or move), delete, resolve, list.",
+alias_app = typer.Typer(help="Aliases of a policy (deprecated: `coexist policies promote|unalias|show`).",
                         no_args_is_help=True)
 app.add_typer(envs_app, name="envs")
 app.add_typer(alias_app, name="alias")
+
+def _replaced_by(old: str, new: str) -> None:
+    """Say, on stderr, that ``coexist store OLD`` is deprecated in favour of ``coexist NEW``."""
+    typer.echo(f"warning: `coexist store {old}` is deprecated and goes in the next release: use "
+               f"`coexist {new}`, the same on this store or, with --url, on a service", err=True)
+
 
 DatabaseOpt = Annotated[
     str | None,
@@ -172,7 +187,8 @@ def list_versions(
     artifact_root: ArtifactOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """List versions, filtered and paginated (registration order)."""
+    """Deprecated, use `coexist policies list`: list versions."""
+    _replaced_by("list", "policies list")
     with _store(database_url, artifact_root) as store:
         page = store.list_versions(env=env, kind=kind, goal=goal, registered_by=registered_by,
                                    include_deprecated=not no_deprecated, limit=limit,
@@ -195,7 +211,8 @@ def show(
     artifact_root: ArtifactOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Show one version: digest, size, spec, metadata, lineage, aliases."""
+    """Deprecated, use `coexist policies show`: show one version."""
+    _replaced_by("show", "policies show")
     with _store(database_url, artifact_root) as store:
         v = store.get_version(ref)
         if as_json:
@@ -233,7 +250,8 @@ def register(
     artifact_root: ArtifactOpt = None,
     by: ActorOpt = None,
 ) -> None:
-    """Register a new immutable version from a weights file and a spec."""
+    """Deprecated, use `coexist policies upload`: register a version."""
+    _replaced_by("register", "policies upload")
     try:
         data = weights.read_bytes()
     except OSError as exc:
@@ -261,7 +279,8 @@ def alias_set(
     artifact_root: ArtifactOpt = None,
     by: ActorOpt = None,
 ) -> None:
-    """Set or move an alias."""
+    """Deprecated, use `coexist policies promote`: set or move an alias."""
+    _replaced_by("alias set", "policies promote")
     with _store(database_url, artifact_root) as store:
         a = store.set_alias(policy, name, version, actor=_actor(by), expected_version=expect)
         typer.echo(f"{a.policy.name}:{a.name} -> {a.version}")
@@ -277,7 +296,8 @@ def alias_delete(
     artifact_root: ArtifactOpt = None,
     by: ActorOpt = None,
 ) -> None:
-    """Delete an alias."""
+    """Deprecated, use `coexist policies unalias`: delete an alias."""
+    _replaced_by("alias delete", "policies unalias")
     with _store(database_url, artifact_root) as store:
         store.delete_alias(policy, name, actor=_actor(by), expected_version=expect)
         typer.echo(f"deleted {policy}:{name}")
@@ -290,7 +310,8 @@ def alias_resolve(
     database_url: DatabaseOpt = None,
     artifact_root: ArtifactOpt = None,
 ) -> None:
-    """Print the version an alias resolves to."""
+    """Deprecated, use `coexist policies show POLICY:ALIAS`: resolve an alias."""
+    _replaced_by("alias resolve", "policies show POLICY:ALIAS")
     with _store(database_url, artifact_root) as store:
         typer.echo(store.resolve(policy, name).ref)
 
@@ -302,7 +323,8 @@ def alias_list(
     artifact_root: ArtifactOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """List aliases."""
+    """Deprecated, use `coexist policies list`: list aliases."""
+    _replaced_by("alias list", "policies list --env E --kind K --goal G")
     with _store(database_url, artifact_root) as store:
         items = store.list_aliases(policy)
         if as_json:
@@ -321,7 +343,8 @@ def deprecate(
     artifact_root: ArtifactOpt = None,
     by: ActorOpt = None,
 ) -> None:
-    """Deprecate a version: loadable by exact pin only, never through an alias."""
+    """Deprecated, use `coexist policies deprecate`: deprecate a version."""
+    _replaced_by("deprecate", "policies deprecate")
     with _store(database_url, artifact_root) as store:
         v = store.deprecate(ref, actor=_actor(by), reason=reason)
         typer.echo(f"deprecated {v.ref}")
@@ -363,7 +386,8 @@ def audit(
     artifact_root: ArtifactOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """The audit trail: who changed what, when, from which version to which."""
+    """Deprecated, use `coexist policies audit`: the audit trail."""
+    _replaced_by("audit", "policies audit")
     with _store(database_url, artifact_root) as store:
         page = store.audit(subject_prefix=subject, action=action, actor=actor, limit=limit,
                            page_token=page_token)

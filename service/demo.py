@@ -206,25 +206,26 @@ def main() -> None:
     # the episode below is served from) stay as they are, whatever version numbers the zoo brought.
     base = _latest_number("task", "tomato_lettuce")
     first, second = f"cooking/task/tomato_lettuce@{base + 1}", f"cooking/task/tomato_lettuce@{base + 2}"
-    _run("store", "register", "cooking", "task", "tomato_lettuce",
+    _run("policies", "upload", "cooking", "task", "tomato_lettuce",
          *_write_policy("task", 1), "--metadata", str(meta), "--alias", "staging")
-    _run("store", "register", "cooking", "task", "tomato_lettuce", *_write_policy("task", 2))
-    _run("store", "register", "cooking", "interaction", "bread_carrot",
+    _run("policies", "upload", "cooking", "task", "tomato_lettuce", *_write_policy("task", 2))
+    _run("policies", "upload", "cooking", "interaction", "bread_carrot",
          *_write_policy("interaction", 3), "--trained-against", first)
-    _run("store", "register", "cooking", "task", "not_a_recipe", *_write_policy("task", 4),
+    _run("policies", "upload", "cooking", "task", "not_a_recipe", *_write_policy("task", 4),
          expect_fail=True)
     (root / "evil.pkl").write_bytes(b"\x80\x04\x95" + bytes(32))
-    _run("store", "register", "cooking", "task", "tomato_lettuce", "--weights",
+    _run("policies", "upload", "cooking", "task", "tomato_lettuce", "--weights",
          str(root / "evil.pkl"), "--spec", str(root / "task.spec.json"), expect_fail=True)
 
-    _run("store", "list", "--env", "cooking")
-    _run("store", "show", f"cooking/interaction/bread_carrot@{_latest_number('interaction', 'bread_carrot')}")
-    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "staging", str(base + 2),
+    _run("policies", "list", "--env", "cooking")
+    helper = f"cooking/interaction/bread_carrot@{_latest_number('interaction', 'bread_carrot')}"
+    _run("policies", "show", helper)
+    _run("policies", "promote", "cooking/task/tomato_lettuce", "staging", str(base + 2),
          "--expect", str(base + 1))
-    _run("store", "alias", "set", "cooking/task/tomato_lettuce", "staging", str(base + 1),
+    _run("policies", "promote", "cooking/task/tomato_lettuce", "staging", str(base + 1),
          "--expect", str(base + 1), expect_fail=True)
-    _run("store", "deprecate", first, "--reason", f"superseded by @{base + 2}")
-    _run("store", "alias", "resolve", "cooking/task/tomato_lettuce", "staging")
+    _run("policies", "deprecate", first, "--reason", f"superseded by @{base + 2}")
+    _run("policies", "show", "cooking/task/tomato_lettuce:staging")
     _run("store", "verify")
 
     from policy_store.store import PolicyStore
@@ -238,12 +239,12 @@ def main() -> None:
     victim.write_bytes(bytes(data))
     print(f"\n# flipping one byte of {second}'s artifact behind the store's back")
     _run("store", "verify", expect_fail=True)
-    _run("store", "audit")
+    _run("policies", "audit")
     _serve_and_call()
     print(f"\nThe store is in {root}; point COEXIST_DATABASE_URL at it to explore:\n"
           f"  export COEXIST_DATABASE_URL={os.environ['COEXIST_DATABASE_URL']} "
           f"COEXIST_ARTIFACT_ROOT={os.environ['COEXIST_ARTIFACT_ROOT']}\n"
-          "  .venv/bin/coexist store --help")
+          "  .venv/bin/coexist policies --help")
 
 
 if __name__ == "__main__":

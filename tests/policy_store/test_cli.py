@@ -23,7 +23,8 @@ def cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-unt
     def run(*args: str, code: int = 0) -> str:
         result = runner.invoke(app, ["store", *args])
         assert result.exit_code == code, result.output
-        return result.output
+        # the deprecated spellings warn on stderr; errors are on stderr too
+        return result.stdout if code == 0 else result.output
 
     return run
 
@@ -83,7 +84,10 @@ def test_cli_errors_are_one_line_and_non_zero(cli, tmp_path: Path) -> None:  # t
     assert "run `coexist store upgrade`" in cli("list", code=1)
     cli("upgrade")
     out = cli("register", "nowhere", "task", "red", *_files(tmp_path), code=1)
-    assert out.strip() == "error: unknown environment 'nowhere'"
+    # one error line, after the deprecation warning of this spelling (stderr)
+    warning, error = out.strip().splitlines()
+    assert warning.startswith("warning: `coexist store register` is deprecated")
+    assert error == "error: unknown environment 'nowhere'"
     assert "Traceback" not in out
     (tmp_path / "bad.json").write_text("{not json")
     assert "is not valid JSON" in cli("register", "toy", "task", "red", "--weights",
@@ -93,3 +97,26 @@ def test_cli_errors_are_one_line_and_non_zero(cli, tmp_path: Path) -> None:  # t
                                         str(tmp_path / "missing"), code=1)
     assert "invalid version number" in cli("show", "toy/task/red@x", code=1)
     assert "name an installed environment" in cli("envs", "register", code=1)
+
+
+def test_the_policy_commands_of_the_store_warn_and_name_their_replacement(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch
+                                                                          ) -> None:
+    monkeypatch.setenv("COEXIST_DATABASE_URL", f"sqlite:///{tmp_path / 'cli.sqlite'}")
+    monkeypatch.setenv("COEXIST_ARTIFACT_ROOT", str(tmp_path / "artifacts"))
+    runner = CliRunner()
+    assert runner.invoke(app, ["store", "upgrade"]).exit_code == 0
+    (tmp_path / "env.json").write_text(json.dumps(TOY_ENV))
+    assert runner.invoke(app, ["store", "envs", "register", "--from-json", str(tmp_path / "env.json")]
+                         ).stderr == ""  # administration: not deprecated
+    old = runner.invoke(app, ["store", "register", "toy", "task", "red", *_files(tmp_path)])
+    assert old.exit_code == 0 and old.stdout.startswith("registered toy/task/red@1")
+    assert "`coexist store register` is deprecated" in old.stderr
+    assert "`coexist policies upload`" in old.stderr
+    new = runner.invoke(app, ["policies", "upload", "toy", "task", "red", *_files(tmp_path, seed=1)])
+    assert new.exit_code == 0 and new.stdout.startswith("registered toy/task/red@2") and new.stderr == ""
+    moved = runner.invoke(app, ["store", "alias", "set", "toy/task/red", "production", "2"])
+    assert moved.exit_code == 0 and "`coexist policies promote`" in moved.stderr
+    shown = runner.invoke(app, ["policies", "show", "toy/task/red:production"])
+    assert json.loads(shown.stdout)["number"] == 2
+    assert "Deprecated, use `coexist policies upload`" in runner.invoke(app, ["store", "--help"]).stdout
