@@ -32,7 +32,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from policy_store import errors as store_errors
 from policy_store.entities import Environment, PolicyId, PolicyKind, check_name
@@ -154,10 +153,6 @@ class Engine:
     def __init__(self, store: PolicyStore, settings: ServiceSettings | None = None) -> None:
         self.store = store
         self.settings = settings or ServiceSettings()
-        # These networks are far too small for intra-op parallelism: on a busy machine a second
-        # torch thread that is not scheduled stalls every matmul (steps became many times slower
-        # during an evaluation beside other work). The process serving an engine runs one.
-        torch.set_num_threads(self.settings.torch_threads)
         # What runs the stacked forwards (policy_store/networks/backends.py): "torch" or "onnxruntime", once.
         self.backend = resolve_backend(self.settings.backend)
         self.stats = EngineStats()

@@ -70,7 +70,14 @@ async def serve(store: PolicyStore, settings: ServiceSettings, options: ServeOpt
     (``coexist_worker_info``) and in an ``X-Coexist-Worker`` header, and calls ``ready`` where a
     single process prints the line saying where it serves.
     """
-    engine = Engine(store, settings)  # sets torch's intra-op threads (settings.torch_threads)
+    # These networks are far too small for intra-op parallelism: on a busy machine a second torch
+    # thread that is not scheduled stalls every matmul (steps became many times slower during an
+    # evaluation beside other work). The serving process sets it; an engine in another process
+    # (an in-process evaluation) leaves that process's setting alone.
+    import torch
+
+    torch.set_num_threads(settings.torch_threads)
+    engine = Engine(store, settings)
     engine.start()
     # Secure by default: off loopback, even the per-step endpoints need an infer token.
     loopback = options.rest_host in ("127.0.0.1", "localhost", "::1") or options.rest_host.startswith("127.")

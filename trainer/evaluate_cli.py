@@ -73,6 +73,9 @@ def evaluate_command(
         typer.echo(f"error: {exc} (here: --env-option KEY=VALUE)", err=True)
         raise typer.Exit(2) from None
     if via == "inprocess":
+        import torch
+
+        torch.set_num_threads(1)  # the networks are too small for intra-op threads (docs/service.md)
         step = ev.in_process(store)
     elif via in ("rest", "grpc") and url:
         step = ev.over_rest(url, token) if via == "rest" else ev.over_grpc(url, token)
