@@ -34,6 +34,9 @@ project's foraging environment whose lbforaging players are removed and added be
 The network's tensors and sizes are the ``gpl`` architecture of the ``coexist.network/1`` spec
 (``docs/artifact-format.md``); ``docs/training.md`` and ``docs/evaluation.md`` say how it is trained
 and evaluated.
+
+It imports the store's network specs and numpy forward, the environments and the trainer's
+config; nothing of the service.
 """
 
 from trainer.gpl.config import LEARNER, OBSERVATIONS, TURNOVERS, GPLConfig, State, gpl_spec
