@@ -69,9 +69,8 @@ def _zoo_spec(kind: str) -> dict[str, Any]:
         page = store.list_versions(env="cooking", kind=kind, limit=1)
     finally:
         store.close()
-    if not page.items:
-        raise SystemExit(f"demo: the store has no cooking {kind} policy to take the network from; "
-                         f"the zoo ({ZOO}) should bring one")
+    if not page.items:  # the zoo ships every cooking kind; a hand-edited one may not
+        raise SystemExit(f"demo: the zoo ({ZOO}) has no cooking {kind} policy to take the network from")
     return page.items[0].spec
 
 
@@ -182,6 +181,9 @@ def _serve_and_call() -> None:
 
 
 def main() -> None:
+    if not ZOO.joinpath("manifest.json").exists():
+        raise SystemExit(f"demo: the zoo is missing ({ZOO}): the demo serves its trained policies and "
+                         "takes its networks from them; run it from a clone of the repository")
     root = demo_dir()
     if root.exists():
         shutil.rmtree(root)
@@ -194,8 +196,7 @@ def main() -> None:
           "with random weights, and so does the episode for whatever the zoo lacks)")
 
     _run("store", "upgrade")
-    if ZOO.joinpath("manifest.json").exists():  # the trained policies that ship with coexist
-        _run("store", "import", str(ZOO))
+    _run("store", "import", str(ZOO))  # the trained policies that ship with coexist
     _run("store", "envs", "register", "--all")
     _run("store", "envs")
 
