@@ -32,12 +32,14 @@ def whole_number(text: str, *, allow_zero: bool = False, field: str = "version")
     return int(text)
 
 
-def all_versions(store: PolicyStore, env: str | None = None) -> list[PolicyVersion]:
-    """Every version (of ``env``), up to MAX_VERSION_PAGES pages of the store's listing."""
+def all_versions(store: PolicyStore, env: str | None = None, kind: str | None = None,
+                 goal: str | None = None) -> list[PolicyVersion]:
+    """Every version (of ``env``, ``kind``, ``goal``), up to MAX_VERSION_PAGES pages of the store's
+    listing."""
     out: list[PolicyVersion] = []
     token = None
     for _ in range(MAX_VERSION_PAGES):
-        page = store.list_versions(env=env, limit=1000, page_token=token)
+        page = store.list_versions(env=env, kind=kind, goal=goal, limit=1000, page_token=token)
         out += page.items
         token = page.next_token
         if token is None:
@@ -87,7 +89,7 @@ def policy(store: PolicyStore, name: str, *, moved: str | None, can_write: bool)
     with store_call("policy"):
         pid = parse_policy_id(name)
         aliases = store.list_aliases(pid)
-    mine = sorted((v for v in all_versions(store, pid.env) if v.policy == pid), key=lambda v: -v.number)
+    mine = sorted(all_versions(store, pid.env, pid.kind.value, pid.goal), key=lambda v: -v.number)
     if not mine:
         raise NotFoundError(f"policy {name!r} has no versions", "policy")
     return {"policy": pid, "aliases": aliases, "versions": mine, "moved": moved, "can_write": can_write,

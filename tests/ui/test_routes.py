@@ -215,3 +215,12 @@ def test_a_live_episode_is_played_in_the_kitchen_its_task_policy_was_trained_in(
         assert after.env.spec().options["n_agents"] == 1
     finally:
         st.close()
+
+
+def test_a_policy_page_lists_that_policys_versions_only(client: TestClient, tokens: dict[str, str]) -> None:
+    # cooking holds a task policy, a goal-inference model and four interaction policies, one version each
+    for name in ("cooking/goal_inference", "cooking/interaction/bread_carrot"):
+        page = client.get(f"/ui/policy/{name}", headers=bearer(tokens["r"]))
+        assert page.status_code == 200
+        refs = set(re.findall(r"cooking/[a-z_]+(?:/[a-z_]+)?@\d+", page.text))
+        assert refs == {f"{name}@1"}
