@@ -88,13 +88,15 @@ def list_versions(
     kind: Annotated[str | None, typer.Option()] = None,
     goal: Annotated[str | None, typer.Option()] = None,
     registered_by: Annotated[str | None, typer.Option("--registered-by")] = None,
+    no_deprecated: Annotated[bool, typer.Option("--no-deprecated", help="Leave deprecated versions out.")
+                             ] = False,
     limit: Annotated[int, typer.Option()] = 50,
     page_token: Annotated[str | None, typer.Option("--page-token")] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """List versions, filtered and paginated."""
+    """List versions, filtered and paginated; each with its aliases."""
     page = _run(ctx, "versions", env=env, kind=kind, goal=goal, registered_by=registered_by,
-                limit=limit, page_token=page_token)
+                include_deprecated=False if no_deprecated else None, limit=limit, page_token=page_token)
     if as_json:
         _show(page)
         return

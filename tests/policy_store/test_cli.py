@@ -119,4 +119,9 @@ def test_the_policy_commands_of_the_store_warn_and_name_their_replacement(tmp_pa
     assert moved.exit_code == 0 and "`coexist policies promote`" in moved.stderr
     shown = runner.invoke(app, ["policies", "show", "toy/task/red:production"])
     assert json.loads(shown.stdout)["number"] == 2
+    assert runner.invoke(app, ["policies", "deprecate", "toy/task/red@1"]).exit_code == 0
+    listed = runner.invoke(app, ["policies", "list", "--no-deprecated", "--json"])
+    assert [v["number"] for v in json.loads(listed.stdout)["items"]] == [2]  # what store list had
+    everything = runner.invoke(app, ["policies", "list", "--json"])
+    assert [v["number"] for v in json.loads(everything.stdout)["items"]] == [1, 2]
     assert "Deprecated, use `coexist policies upload`" in runner.invoke(app, ["store", "--help"]).stdout
