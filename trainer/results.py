@@ -393,7 +393,7 @@ def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str
         payload = {
             "format": FORMAT, "scenario": key, "env": spec.env, "n_agents": spec.n_agents,
             "combinations": [list(c) for c in spec.combinations], "env_options": scenario.env_options,
-            "training_seeds": list(use),
+            "training_seeds": list(use), "training": training_cost(store, spec.env, use, plan),
             "partners": (f"the task policies aliased {spec.partners!r}" if spec.partners
                          else "the task policies of the next training seed"),
             "episodes_per_seed_per_combination": per_combo, "plan": plan,

@@ -187,7 +187,8 @@ def render(figures_dir: Path, out: Path) -> list[Verdict]:
                 lines.append(f"- `{key}`: not measured (no figures file).")
                 continue
             env = TRAINING.get(key) or SCENARIOS[key].env
-            training = figures.get(f"training-{env}", {}).get("training", {})
+            # what trained the versions this file played (older files: those of Fig. 5's file)
+            training = f.get("training") or figures.get(f"training-{env}", {}).get("training", {})
             if "kinds" in f:
                 kinds = ", ".join(f"{k}: {v['goals']} goals × {v['seeds']} seeds"
                                   for k, v in f["kinds"].items())

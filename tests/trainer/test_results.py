@@ -140,7 +140,7 @@ def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> 
     cost = json.loads(written["training-particle"].read_text())["training"]
     assert cost["cpu_hours"] == pytest.approx((3 * (6 * 18 + 6 * 36 + 36) + 8 * 36) / 3600, abs=1e-3)
     assert cost["cpu_hours_by_kind"]["task"] == pytest.approx(3 * 6 * 18 / 3600, abs=1e-3)
-    assert "training" not in data
+    assert data["training"] == cost  # what trained the versions it played: the same store and seeds
     hits = data["methods"]["entropy"]["gi_counts_per_seed"]
     assert [sum(h) for h in hits] == [3 * 50] * 3  # one guess a step, 50 steps, 3 episodes a seed
 
