@@ -19,6 +19,7 @@ Run: ``python -m trainer.independent ENV GOAL [GOAL ...] --episodes N --seed S``
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from typing import Any
 
@@ -147,9 +148,11 @@ def train_partner(env_name: str, goal: str, *, episodes: int, seed: int, conv: b
 
 
 def train_partners(store: PolicyStore, env_name: str, goals: list[str], *, episodes: int, seed: int,
-                   actor: str = "independent") -> list[str]:
+                   actor: str = "independent", options: dict[str, Any] | None = None,
+                   config: PPOConfig | None = None) -> list[str]:
     """Train and register an SB3 task policy per goal, aliased ``sb3``, with the network of the
-    store's task policies for that goal (``paper_spec``'s default where there are none); their refs."""
+    store's task policies for that goal (``paper_spec``'s default where there are none); their refs.
+    ``options``: the task view's environment options (None: one agent alone)."""
     from policy_store.errors import NotFoundError
 
     refs = []
@@ -163,12 +166,39 @@ def train_partners(store: PolicyStore, env_name: str, goals: list[str], *, episo
                 store.get_environment(env_name)
             except NotFoundError:
                 raise ValueError(f"the store has no environment {env_name!r}") from None
-        spec, tensors, meta = train_partner(env_name, goal, episodes=episodes, seed=seed, conv=conv)
+        spec, tensors, meta = train_partner(env_name, goal, episodes=episodes, seed=seed, conv=conv,
+                                            options=options, config=config)
         meta["env_revision"] = envs.make(env_name).spec().revision
         version = store.register(env_name, "task", goal, encode_safetensors(tensors), spec, actor=actor,
                                  metadata=meta, aliases=[PARTNER_ALIAS])
         refs.append(version.ref)
     return refs
+
+
+def plan_settings(plan_path: str | None, env_name: str, goals: list[str]
+                  ) -> tuple[dict[str, Any] | None, PPOConfig | None, int]:
+    """The task view's options, PPO settings and episode budget a plan's ``[task]`` gives
+    ``goals`` (None, None, 200 without a plan). The goals must share them: one run per call."""
+    if plan_path is None:
+        return None, None, 200
+    from trainer.plan import PlanError, load_plan
+
+    try:
+        plan = load_plan(plan_path)
+    except (OSError, PlanError) as exc:
+        raise ValueError(str(exc)) from None
+    if plan.env != env_name:
+        raise ValueError(f"{plan_path} trains {plan.env!r}, not {env_name!r}")
+    jobs = {j.goal: j for j in plan.jobs if j.kind == "task" and j.seed == plan.jobs[0].seed}
+    unknown = [g for g in goals if g not in jobs]
+    if unknown:
+        raise ValueError(f"{plan_path} has no task job for {unknown} (its goals: {sorted(jobs)})")
+    settings = {(json.dumps(jobs[g].env_options, sort_keys=True), json.dumps(jobs[g].ppo, sort_keys=True),
+                 jobs[g].episodes) for g in goals}
+    if len(settings) > 1:
+        raise ValueError(f"{plan_path} trains {goals} with different settings: one goal per call")
+    job = jobs[goals[0]]
+    return dict(job.env_options), PPOConfig.from_dict(dict(job.ppo)), job.episodes
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -180,14 +210,27 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("env")
     parser.add_argument("goals", nargs="+")
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="episodes per goal (default: the plan's task budget, else 200)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--plan", default=None,
+                        help="a plan file: train each goal as its [task] section does (environment "
+                             "options, budget, PPO settings)")
     args = parser.parse_args(argv)
+    try:
+        options, config, episodes = plan_settings(args.plan, args.env, args.goals)
+    except ValueError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    if args.episodes is not None:
+        episodes = args.episodes
+    if episodes < 1:
+        parser.exit(2, f"{parser.prog}: error: --episodes must be positive, got {episodes}\n")
     torch.set_num_threads(1)
     settings = StoreSettings()
     store = PolicyStore.open(settings.database_url, str(settings.artifact_root))
     try:
-        for ref in train_partners(store, args.env, args.goals, episodes=args.episodes, seed=args.seed):
+        for ref in train_partners(store, args.env, args.goals, episodes=episodes, seed=args.seed,
+                                  options=options, config=config):
             print(ref)
     finally:
         store.close()

@@ -85,6 +85,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {s.key: s for s in (
     ScenarioSpec("particle-2-sb3", "particle", 2, (("a0", "e4"), ("c2", "b1"), ("d3", "a4")),
                  partners=PARTNER_ALIAS),
     ScenarioSpec("foraging-2", "foraging", 2, (("collect_food",) * 2,)),
+    ScenarioSpec("foraging-2-sb3", "foraging", 2, (("collect_food",) * 2,), partners=PARTNER_ALIAS),
     ScenarioSpec("foraging-5", "foraging", 5, (("collect_food",) * 5,),
                  methods=("entropy", "equal", "task", "perfect_gi", "joint", "gpl")),
 )}
@@ -167,10 +168,11 @@ def _claims() -> tuple[Claim, ...]:
         out.append(Claim("11", scen, "entropy weighting beats equal weighting on team reward",
                          "entropy", "equal", "team_reward", "greater",
                          "Fig. 11 / §4.4: \"a performance difference\" in cooking and particle"))
-    out.append(Claim("11", "foraging-2", "entropy and equal weighting tie on team reward (within 5%)",
-                     "entropy", "equal", "team_reward", "equal",
-                     "Fig. 11 / §4.4: the difference is shown in cooking and particle only",
-                     margin=0.05, relative=True))
+    for scen in ("foraging-2", "foraging-2-sb3"):
+        out.append(Claim("11", scen, "entropy and equal weighting tie on team reward (within 5%)",
+                         "entropy", "equal", "team_reward", "equal",
+                         "Fig. 11 / §4.4: the difference is shown in cooking and particle only",
+                         margin=0.05, relative=True))
     for scen in ("cooking-2", "particle-2"):
         out.append(Claim("9", scen, "goal-inference accuracy is higher at 50–60% of the episode than "
                          "in its first tenth", "gi_bin_5", "gi_bin_0", "gi", "greater",

@@ -12,7 +12,15 @@ from helpers import particle_seed_store
 from policy_store.networks import parse_spec
 from policy_store.networks.numpy_forward import FastNetwork
 from trainer.architecture import paper_spec
-from trainer.independent import PARTNER_ALIAS, sb3_model, sb3_tensors, task_gym, train_partners
+from trainer.independent import (
+    PARTNER_ALIAS,
+    main,
+    plan_settings,
+    sb3_model,
+    sb3_tensors,
+    task_gym,
+    train_partners,
+)
 from trainer.ppo import PPOConfig
 from trainer.views import task_view
 
@@ -56,3 +64,35 @@ def test_partners_are_registered_with_the_stores_network_and_aliased_sb3(tmp_pat
     with pytest.raises(ValueError, match="no environment 'cooking'"):
         train_partners(store, "cooking", ["tomato_lettuce"], episodes=1, seed=0)
     store.close()
+
+
+def test_a_plan_gives_the_partners_its_task_options_budget_and_ppo_settings(tmp_path: Path) -> None:
+    # Foraging's task policies learn under the plan's food levels; a partner trained without them
+    # would learn another game.
+    options, config, episodes = plan_settings("trainer/plans/foraging.toml", "foraging", ["collect_food"])
+    assert options == {"food_levels": "team", "n_agents": 1} and episodes == 1000
+    assert config == PPOConfig()
+    plan = tmp_path / "p.toml"
+    plan.write_text('name = "p"\nenv = "particle"\nseeds = [0]\n[task]\ngoals = ["a0", "e4"]\n'
+                    'episodes = 7\ngoal_episodes = { e4 = 9 }\nppo = { learning_rate = 0.001 }\n')
+    options, config, episodes = plan_settings(str(plan), "particle", ["a0"])
+    assert episodes == 7 and config is not None and config.learning_rate == 0.001
+    assert plan_settings(None, "particle", ["a0"]) == (None, None, 200)
+    with pytest.raises(ValueError, match="different settings"):
+        plan_settings(str(plan), "particle", ["a0", "e4"])
+    with pytest.raises(ValueError, match="trains 'particle', not 'foraging'"):
+        plan_settings(str(plan), "foraging", ["a0"])
+    with pytest.raises(ValueError, match=r"no task job for \['zz'\]"):
+        plan_settings(str(plan), "particle", ["zz"])
+
+
+def test_the_cli_refuses_a_plan_of_another_environment_without_touching_the_store(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("COEXIST_DATABASE_URL", f"sqlite:///{tmp_path / 'store.db'}")
+    monkeypatch.setenv("COEXIST_ARTIFACT_ROOT", str(tmp_path / "artifacts"))
+    for argv, why in ((["particle", "a0", "--plan", "trainer/plans/foraging.toml"], "not 'particle'"),
+                      (["foraging", "collect_food", "--episodes", "0"], "must be positive")):
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        assert exit_.value.code == 2 and why in capsys.readouterr().err
+    assert not (tmp_path / "store.db").exists()
