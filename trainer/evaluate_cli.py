@@ -107,6 +107,9 @@ def results_command(
         "--figure", help="Measure the scenarios this figure of the paper needs (7, 8, 9, 10, 11 or all; "
         "repeatable) on the store, writing their figures files, then render. Without it, only render "
         "docs/results.md from the figures files there are.")] = None,
+    scenario: Annotated[list[str] | None, typer.Option(
+        "--scenario", help="Measure this scenario (e.g. foraging-2-sb3; repeatable). With --figure: "
+        "only those of the figure's scenarios.")] = None,
     database_url: Annotated[str | None, typer.Option(
         envvar="COEXIST_DATABASE_URL", help="The store holding a plan's training seeds.")] = None,
     artifact_root: Annotated[str | None, typer.Option(envvar="COEXIST_ARTIFACT_ROOT")] = None,
@@ -124,7 +127,8 @@ def results_command(
     out: Annotated[Path, typer.Option(help="The Markdown report; its charts go in results/ beside it.")
                    ] = Path("docs/results.md"),
 ) -> None:
-    """The paper's experiments: measure a figure's scenarios (--figure), then render docs/results.md."""
+    """The paper's experiments: measure a figure's scenarios (--figure, --scenario), then render
+    docs/results.md."""
     import tempfile
 
     from policy_store.errors import StoreError
@@ -137,6 +141,17 @@ def results_command(
         keys: list[str] = []
         for f in figure or []:
             keys += [k for k in paper.figure_scenarios(f) if k not in keys]
+        if scenario:
+            known = (*paper.TRAINING, *paper.SCENARIOS)
+            unknown = [k for k in scenario if k not in known]
+            if unknown:
+                raise ValueError(f"unknown scenario {unknown[0]!r}; the scenarios: {', '.join(known)}")
+            if figure:
+                outside = [k for k in scenario if k not in keys]
+                if outside:
+                    raise ValueError(f"--scenario {outside[0]} is not among the scenarios of --figure "
+                                     f"{', '.join(figure)}: {', '.join(keys)}")
+            keys = [k for k in (keys or list(dict.fromkeys(scenario))) if k in scenario]
         seed_list = None if seeds is None else [int(s) for s in seeds.split(",") if s.strip()]
         if episodes_per_seed < 1:
             raise ValueError("--episodes-per-seed must be at least 1")

@@ -178,6 +178,17 @@ def test_the_command_measures_a_figure_and_refuses_bad_input(tmp_path: Path) -> 
     assert (figures / "particle-2.json").exists() and "measured claims reproduced" in ok.output
     again = runner.invoke(app, ["results", *common])  # render only, from the files
     assert again.exit_code == 0 and out.read_text().startswith("# Results")
+    for argv, why in ((["--scenario", "particle-3"], "unknown scenario 'particle-3'"),
+                      (["--figure", "8", "--scenario", "particle-5"], "not among the scenarios of --figure 8")):
+        refused = runner.invoke(app, ["results", *argv, "--database-url", url, "--artifact-root", root,
+                                      *common])
+        assert refused.exit_code == 1 and why in refused.output
+    (figures / "particle-2.json").unlink()
+    only = runner.invoke(app, ["results", "--scenario", "particle-2", "--episodes-per-seed", "3",
+                               "--database-url", url, "--artifact-root", root, *common])
+    assert only.exit_code == 0, only.output
+    # particle-2 alone: Fig. 11 and the bare --scenario play nothing else.
+    assert (figures / "particle-2.json").exists() and not (figures / "particle-5.json").exists()
 
 
 def test_every_claim_names_a_known_scenario_and_methods() -> None:
