@@ -27,7 +27,7 @@ REPORT_METRICS = ("focal_completed", "others_completed", "focal_reward", "team_r
 
 def whole_number(text: str, *, allow_zero: bool = False, field: str = "version") -> int:
     """``text`` as a positive whole number (or zero), or a 422 naming ``field``."""
-    if not text.strip().isdigit() or (int(text) == 0 and not allow_zero) or int(text) > 2**31:
+    if not text.strip().isdigit() or (int(text) == 0 and not allow_zero) or int(text) > 2**31 - 1:
         raise InvalidRequestError(f"{field} must be a positive whole number, got {text!r}", field)
     return int(text)
 

@@ -112,6 +112,11 @@ def test_alias_moves_need_write_the_session_form_field_and_a_current_expectation
     assert bad.status_code == 422 and "<code>version</code>" in bad.text
     zero = client.get(f"/ui/move/{policy}?alias=staging&version=0", headers=bearer(tokens["w"]))
     assert zero.status_code == 422
+    # The store numbers versions up to 2**31 - 1: one more is refused as the form's field.
+    huge = client.get(f"/ui/move/{policy}?alias=staging&version={2**31}", headers=bearer(tokens["w"]))
+    assert huge.status_code == 422 and "<code>version</code>" in huge.text
+    top = client.get(f"/ui/move/{policy}?alias=staging&version={2**31 - 1}", headers=bearer(tokens["w"]))
+    assert top.status_code == 404  # a valid number the store has no version for
 
 
 def test_live_episode_needs_infer_when_required_and_validates_its_body(
