@@ -452,9 +452,9 @@ def token_revoke(name: Annotated[str, typer.Argument(help="The token's name.")],
 def export_cmd(
     out: Annotated[Path, typer.Argument(help="Directory to write the zoo to.")],
     env: Annotated[list[str] | None, typer.Option("--env", help="Only these environments.")] = None,
-    alias: Annotated[str, typer.Option(
-        help="Export the versions this alias points at; a glob ('seed-*') exports every matching "
-        "alias's.")] = "production",
+    alias: Annotated[list[str] | None, typer.Option(
+        "--alias", help="Export the versions this alias points at (default: production); a glob "
+        "('seed-*') exports every matching alias's; repeatable.")] = None,
     database_url: DatabaseOpt = None,
     artifact_root: ArtifactOpt = None,
 ) -> None:
@@ -462,7 +462,7 @@ def export_cmd(
     from policy_store.zoo import export_zoo
 
     with _store(database_url, artifact_root) as store:
-        manifest = export_zoo(store, out, envs=env, alias=alias)
+        manifest = export_zoo(store, out, envs=env, alias=alias or ["production"])
     size = sum(v["size_bytes"] for v in manifest["versions"])
     typer.echo(f"exported {len(manifest['versions'])} versions ({size / 2**20:.1f} MiB) to {out}")
 

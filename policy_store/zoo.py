@@ -10,7 +10,7 @@ target store gives them) and sets the aliases; importing the same zoo again chan
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from fnmatch import fnmatchcase
 from pathlib import Path
@@ -34,16 +34,21 @@ class ImportReport:
 
 
 def export_zoo(store: PolicyStore, out: Path, *, envs: Iterable[str] | None = None,
-               alias: str = "production") -> dict[str, Any]:
+               alias: str | Sequence[str] = "production") -> dict[str, Any]:
     """Write the versions ``alias`` points at (and their lineage) for ``envs`` (default: all).
 
     ``alias`` may be a glob (``seed-*``): every version an alias it matches points at is written,
-    e.g. all training seeds of a plan (``trainer.evaluate.alias_training_seeds``) at once.
+    e.g. all training seeds of a plan (``trainer.evaluate.alias_training_seeds``) at once. Several
+    aliases or globs (``["seed-*", "sb3"]``) write what any of them matches.
     """
+    patterns = [alias] if isinstance(alias, str) else list(alias)
+    if not patterns:
+        raise ValueError("name at least one alias to export")
     wanted = set(envs) if envs is not None else {e.name for e in store.list_environments()}
     chosen: dict[str, PolicyVersion] = {}
     for a in store.list_aliases():
-        if fnmatchcase(a.name, alias) and a.policy.env in wanted and not a.version_deprecated:
+        if (any(fnmatchcase(a.name, p) for p in patterns) and a.policy.env in wanted
+                and not a.version_deprecated):
             v = store.get_version(f"{a.policy.name}@{a.version}")
             chosen[v.ref] = v
     pending = [p for v in chosen.values() for p in v.trained_against]
@@ -65,7 +70,8 @@ def export_zoo(store: PolicyStore, out: Path, *, envs: Iterable[str] | None = No
     environments = [jsonable(e) for e in store.list_environments() if e.name in wanted]
     for e in environments:
         e.pop("created_at", None)
-    manifest = {"format": FORMAT, "alias": alias, "environments": environments, "versions": versions}
+    manifest = {"format": FORMAT, "alias": patterns[0] if len(patterns) == 1 else patterns,
+                "environments": environments, "versions": versions}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest
 

@@ -91,3 +91,16 @@ def test_a_glob_alias_exports_every_training_seed_at_once(store: PolicyStore, tm
     assert import_zoo(target, tmp_path / "seeds", actor="importer").new == 3
     assert [target.resolve("toy/task/red", f"seed-{s}").metadata["seed"] for s in range(3)] == [0, 1, 2]
     target.close()
+    # Several aliases (the CLI's repeated --alias): what any of them points at, once each.
+    store.set_alias("toy/task/red", "sb3", 2, actor="t")
+    both = export_zoo(store, tmp_path / "both", alias=["seed-*", "production", "sb3"])
+    assert both["alias"] == ["seed-*", "production", "sb3"]
+    assert sorted(v["ref"] for v in both["versions"]) == ["toy/task/red@1", "toy/task/red@2",
+                                                          "toy/task/red@3", "toy/task/red@4"]
+    runner = CliRunner()
+    out = runner.invoke(app, ["store", "export", str(tmp_path / "cli"), "--alias", "seed-1",
+                              "--alias", "production", "--database-url", store.url,
+                              "--artifact-root", store.artifacts.describe()])
+    assert out.exit_code == 0 and "exported 2 versions" in out.output
+    with pytest.raises(ValueError, match="at least one alias"):
+        export_zoo(store, tmp_path / "none", alias=[])
