@@ -20,7 +20,7 @@ import functools
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -199,6 +199,22 @@ FIGURE_TITLES = {
 # -- measuring ----------------------------------------------------------------------------------
 
 
+def method_needs(spec: ScenarioSpec) -> dict[str, list[tuple[str, str]]]:
+    """Per method of the scenario: the (kind, goal) of every policy its training seeds must have."""
+    goals = sorted({g for c in spec.combinations for g in c})
+    others = sorted({g for c in spec.combinations for g in c[1:]})
+    need: dict[str, list[tuple[str, str]]] = {
+        "task": [("task", g) for g in goals],
+        "perfect_gi": [("task", g) for g in goals] + [("interaction", g) for g in others],
+    }
+    need["entropy"] = need["perfect_gi"] + [("goal_inference", "")]
+    need["equal"] = need["entropy"]
+    need["joint"] = [("task", g) for g in goals] + [
+        ("joint", JOINT_GOAL_SEPARATOR.join(c)) for c in spec.combinations]
+    need["gpl"] = [("task", g) for g in goals] + [("gpl", c[0]) for c in spec.combinations]
+    return {m: need[m] for m in spec.methods}
+
+
 def available_methods(store: PolicyStore, spec: ScenarioSpec,
                       seeds: Sequence[int]) -> tuple[list[str], dict[str, str]]:
     """The methods of ``spec`` whose policies every training seed has; why each other one is not."""
@@ -213,17 +229,8 @@ def available_methods(store: PolicyStore, spec: ScenarioSpec,
         except StoreError:
             return False
 
-    goals = sorted({g for c in spec.combinations for g in c})
+    need = method_needs(spec)
     others = sorted({g for c in spec.combinations for g in c[1:]})
-    need: dict[str, list[tuple[str, str]]] = {
-        "task": [("task", g) for g in goals],
-        "perfect_gi": [("task", g) for g in goals] + [("interaction", g) for g in others],
-    }
-    need["entropy"] = need["perfect_gi"] + [("goal_inference", "")]
-    need["equal"] = need["entropy"]
-    need["joint"] = [("task", g) for g in goals] + [
-        ("joint", JOINT_GOAL_SEPARATOR.join(c)) for c in spec.combinations]
-    need["gpl"] = [("task", g) for g in goals] + [("gpl", c[0]) for c in spec.combinations]
     if spec.partners is not None:  # the others' task policies, from another method
         absent = []
         for g in others:
@@ -248,13 +255,29 @@ def available_methods(store: PolicyStore, spec: ScenarioSpec,
     return methods, missing
 
 
-def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str | None) -> dict[str, Any]:
+def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str | None,
+                  policies: Collection[tuple[str, str]] | None = None,
+                  partners: str | None = None) -> dict[str, Any]:
     """CPU-hours of the training seeds' versions (every restart attempt and calibration counted),
     from their metadata: each job ran on one core, and the seeds of a seed batch shared one
-    process, so a batched version's wall time is divided by its batch's size."""
+    process, so a batched version's wall time is divided by its batch's size. ``policies``: only
+    these (kind, goal) (a scenario's: what its methods played); ``partners``: also the versions
+    of those task policies this alias points at (the independent partners), as their own kind."""
     total, versions = 0.0, 0
     by_kind: dict[str, float] = {}
     for policy in store.list_policies(env=env):
+        if policies is not None and (policy.kind.value, policy.goal) not in policies:
+            continue
+        if partners is not None and policy.kind.value == "task":
+            try:
+                meta = store.resolve(policy.name, partners).metadata
+            except StoreError:
+                pass
+            else:
+                wall = float((meta.get("summary") or {}).get("wall_time_s") or 0.0)
+                total += wall
+                versions += 1
+                by_kind["partners"] = by_kind.get("partners", 0.0) + wall
         for seed in seeds:
             try:
                 v = store.resolve(policy.name, SEED_ALIAS.format(seed))
@@ -395,7 +418,10 @@ def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str
         payload = {
             "format": FORMAT, "scenario": key, "env": spec.env, "n_agents": spec.n_agents,
             "combinations": [list(c) for c in spec.combinations], "env_options": scenario.env_options,
-            "training_seeds": list(use), "training": training_cost(store, spec.env, use, plan),
+            "training_seeds": list(use),
+            "training": training_cost(store, spec.env, use, plan,
+                                      policies={p for m in methods for p in method_needs(spec)[m]},
+                                      partners=spec.partners),
             "partners": (f"the task policies aliased {spec.partners!r}" if spec.partners
                          else "the task policies of the next training seed"),
             "episodes_per_seed_per_combination": per_combo, "plan": plan,

@@ -140,7 +140,13 @@ def test_measure_writes_figures_and_render_tests_every_claim(tmp_path: Path) -> 
     cost = json.loads(written["training-particle"].read_text())["training"]
     assert cost["cpu_hours"] == pytest.approx((3 * (6 * 18 + 6 * 36 + 36) + 8 * 36) / 3600, abs=1e-3)
     assert cost["cpu_hours_by_kind"]["task"] == pytest.approx(3 * 6 * 18 / 3600, abs=1e-3)
-    assert data["training"] == cost  # what trained the versions it played: the same store and seeds
+    # The scenario counts only what its methods played: the 6 task policies, the interaction
+    # policies of the others' 3 goals and GI, not the other helpers nor the joint learners (joint
+    # is not played: seed 2 lacks one).
+    played = data["training"]
+    assert played["cpu_hours"] == pytest.approx(3 * (6 * 18 + 3 * 36 + 36) / 3600, abs=1e-3)
+    assert set(played["cpu_hours_by_kind"]) == {"task", "interaction", "goal_inference"}
+    assert played["cpu_hours_by_kind"]["task"] == cost["cpu_hours_by_kind"]["task"]
     hits = data["methods"]["entropy"]["gi_counts_per_seed"]
     assert [sum(h) for h in hits] == [3 * 50] * 3  # one guess a step, 50 steps, 3 episodes a seed
 
@@ -179,7 +185,8 @@ def test_the_command_measures_a_figure_and_refuses_bad_input(tmp_path: Path) -> 
     again = runner.invoke(app, ["results", *common])  # render only, from the files
     assert again.exit_code == 0 and out.read_text().startswith("# Results")
     for argv, why in ((["--scenario", "particle-3"], "unknown scenario 'particle-3'"),
-                      (["--figure", "8", "--scenario", "particle-5"], "not among the scenarios of --figure 8")):
+                      (["--figure", "8", "--scenario", "particle-5"],
+                       "not among the scenarios of --figure 8")):
         refused = runner.invoke(app, ["results", *argv, "--database-url", url, "--artifact-root", root,
                                       *common])
         assert refused.exit_code == 1 and why in refused.output
@@ -240,4 +247,7 @@ def test_independent_partners_replace_the_next_seeds_where_a_scenario_asks(tmp_p
     assert sorted({r for r in loaded if "/task/" in r and ":" in r}) == sorted(
         f"particle/task/{g}:sb3" for g in ("e4", "b1", "a4"))
     assert len(sb3) == 3
+    # The partners' training counts as its own kind, from their own metadata.
+    partner_s = sum(store.get_version(ref).metadata["summary"]["wall_time_s"] for ref in sb3)
+    assert data["training"]["cpu_hours_by_kind"]["partners"] == pytest.approx(partner_s / 3600, abs=1e-3)
     store.close()
