@@ -151,7 +151,7 @@ def results_command(
                 if outside:
                     raise ValueError(f"--scenario {outside[0]} is not among the scenarios of --figure "
                                      f"{', '.join(figure)}: {', '.join(keys)}")
-            keys = [k for k in (keys or list(dict.fromkeys(scenario))) if k in scenario]
+            keys = [k for k in keys if k in scenario] if figure else list(dict.fromkeys(scenario))
         seed_list = None if seeds is None else [int(s) for s in seeds.split(",") if s.strip()]
         if episodes_per_seed < 1:
             raise ValueError("--episodes-per-seed must be at least 1")
