@@ -112,6 +112,14 @@ ProgressHook = Callable[[str, str, dict[str, Any]], None]
 """(job id, event: skipped | started | progress | finished | failed, details)."""
 
 
+def plan_alias(plan: Plan, job: JobSpec) -> str | None:
+    """The alias a job's version takes: the plan's ``alias`` for the plan's first seed, the one the
+    zoo ships, and none for the others. Moving it with every seed would leave ``production`` on
+    whichever seed registered last (seeds train in any order, over several ``--only`` runs); the
+    other seeds are found by their ``seed`` metadata (``trainer.evaluate.alias_training_seeds``)."""
+    return plan.alias if job.seed == plan.seeds[0] else None
+
+
 def run_plan(
     plan: Plan,
     *,
@@ -185,7 +193,8 @@ def run_plan(
                         groups.append(rest)
                 elif all(d in done for job in group for d in deps[job.id]):
                     groups.remove(group)
-                    ctxs = [replace(base, inputs={plan.job(d).goal: done[d] for d in deps[job.id]})
+                    ctxs = [replace(base, inputs={plan.job(d).goal: done[d] for d in deps[job.id]},
+                                    alias=plan_alias(plan, job))
                             for job in group]
                     for job in group:
                         notify(job.id, "started", {"episodes": job.episodes, "seed_batch": len(group)})
