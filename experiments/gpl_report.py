@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         store.close()
     figures["command"] = ("python -m experiments.gpl_report --database-url URL --artifact-root DIR "
-                          f"--episodes {args.episodes} --out {args.out}")
+                          f"--episodes {args.episodes} --out {args.out}" + (" --reuse" if args.reuse else ""))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(figures, indent=1) + "\n")
     print(f"wrote {args.out}")
