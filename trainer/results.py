@@ -74,6 +74,10 @@ SCENARIOS: dict[str, ScenarioSpec] = {s.key: s for s in (
                                              ("cucumber_onion", "bread_banana"),
                                              ("apple_watermelon", "bread_pepper")),
                  env_options={"scenario": "interaction"}),
+    ScenarioSpec("cooking-2-sb3", "cooking", 2, (("tomato_lettuce", "bread_carrot"),
+                                                 ("cucumber_onion", "bread_banana"),
+                                                 ("apple_watermelon", "bread_pepper")),
+                 env_options={"scenario": "interaction"}, partners=PARTNER_ALIAS),
     ScenarioSpec("cooking-4", "cooking", 4, (("tomato_lettuce", "bread_carrot", "bread_banana",
                                               "bread_pepper"),), env_options={"scenario": "interaction"}),
     ScenarioSpec("particle-2", "particle", 2, (("a0", "e4"), ("c2", "b1"), ("d3", "a4"))),
@@ -128,7 +132,8 @@ def _claims() -> tuple[Claim, ...]:
                              "of the episodes against the first)", "last_tenth", "first_tenth",
                              f"{kind}_return", "greater",
                              "Fig. 5: the task and interaction learners' reward rises (10 seeds)"))
-    for env, scen in (("cooking", "cooking-2"), ("particle", "particle-2"), ("particle", "particle-2-sb3")):
+    for env, scen in (("cooking", "cooking-2"), ("cooking", "cooking-2-sb3"), ("particle", "particle-2"),
+                      ("particle", "particle-2-sb3")):
         out += [
             Claim("7", scen, "entropy blending completes the focal task more often than the joint learner",
                   "entropy", "joint", "focal_completed", "greater",
