@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from policy_store.entities import JOINT_GOAL_SEPARATOR
+from policy_store.entities import JOINT_GOAL_SEPARATOR, PolicyVersion
 from policy_store.errors import StoreError
 from policy_store.store import PolicyStore
 from trainer.evaluate import (
@@ -260,6 +260,23 @@ def available_methods(store: PolicyStore, spec: ScenarioSpec,
     return methods, missing
 
 
+def _aliased(store: PolicyStore, name: str, alias: str) -> PolicyVersion | None:
+    """The version ``alias`` points at, or None where it points at none."""
+    try:
+        return store.resolve(name, alias)
+    except StoreError:
+        return None
+
+
+def _cpu_seconds(meta: dict[str, Any]) -> float:
+    """One version's core-seconds: its job's wall time (a joint job's ``training_cost``, any
+    other's ``summary``) shared among its seed batch, plus its critic calibration."""
+    cost = meta.get("training_cost") or meta.get("summary") or {}
+    batch = int((meta.get("seed_batch") or {}).get("size") or 1)
+    wall = float(cost.get("wall_time_s") or 0.0) / max(batch, 1)
+    return wall + float((meta.get("critic_calibration") or {}).get("wall_time_s") or 0.0)
+
+
 def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str | None,
                   policies: Collection[tuple[str, str]] | None = None,
                   partners: str | None = None) -> dict[str, Any]:
@@ -273,31 +290,20 @@ def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str 
     for policy in store.list_policies(env=env):
         if policies is not None and (policy.kind.value, policy.goal) not in policies:
             continue
+        charged: list[tuple[str, PolicyVersion | None]] = []
         if partners is not None and policy.kind.value == "task":
-            try:
-                meta = store.resolve(policy.name, partners).metadata
-            except StoreError:
-                pass
-            else:
-                wall = float((meta.get("summary") or {}).get("wall_time_s") or 0.0)
-                total += wall
-                versions += 1
-                by_kind["partners"] = by_kind.get("partners", 0.0) + wall
+            charged.append(("partners", _aliased(store, policy.name, partners)))
         for seed in seeds:
-            try:
-                v = store.resolve(policy.name, SEED_ALIAS.format(seed))
-            except StoreError:
+            v = _aliased(store, policy.name, SEED_ALIAS.format(seed))
+            if v is not None and plan is not None and (v.metadata.get("plan") or {}).get("name") != plan:
+                v = None
+            charged.append((policy.kind.value, v))
+        for kind, v in charged:
+            if v is None:
                 continue
-            meta = v.metadata
-            if plan is not None and (meta.get("plan") or {}).get("name") != plan:
-                continue
-            cost = meta.get("training_cost") or meta.get("summary") or {}
-            batch = int((meta.get("seed_batch") or {}).get("size") or 1)
-            wall = float(cost.get("wall_time_s") or 0.0) / max(batch, 1)
-            wall += float((meta.get("critic_calibration") or {}).get("wall_time_s") or 0.0)
+            wall = _cpu_seconds(v.metadata)
             total += wall
             versions += 1
-            kind = policy.kind.value
             by_kind[kind] = by_kind.get(kind, 0.0) + wall
     return {"cpu_hours": round(total / 3600, 3), "versions": versions,
             "cpu_hours_by_kind": {k: round(v / 3600, 3) for k, v in sorted(by_kind.items())}}
