@@ -1,10 +1,15 @@
-"""What every trainer config shares: being read from a plan's TOML table."""
+"""What every trainer config shares (being read from a plan's TOML table), and the alias names the
+trainer and the evaluation agree on."""
 
 from __future__ import annotations
 
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+SEED_ALIAS = "seed-{}"
+"""The alias of each training seed's version of a policy: the trainer sets it on every version it
+registers, and ``trainer.evaluate.alias_training_seeds`` re-points it at one plan's versions."""
 
 
 def from_table(cls: type[T], values: dict[str, Any], section: str) -> T:

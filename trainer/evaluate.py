@@ -45,6 +45,7 @@ from policy_store.store import PolicyStore
 from policy_store.worlds import trained_options
 from service.schema import ActRequest, ActResponse, OtherAgent
 from trainer import envs, stats
+from trainer.config import SEED_ALIAS
 
 METHODS = ("entropy", "equal", "task", "perfect_gi", "joint")
 """The blending framework and its baselines: what runs when no methods are named."""
@@ -191,8 +192,6 @@ def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] =
     return results
 
 
-SEED_ALIAS = "seed-{}"
-"""The alias :func:`alias_training_seeds` gives each training seed's version of a policy."""
 
 
 def alias_training_seeds(store: PolicyStore, env: str, *, plan: str | None = None,
@@ -201,8 +200,10 @@ def alias_training_seeds(store: PolicyStore, env: str, *, plan: str | None = Non
 
     A plan with ``seeds = [0, …, 9]`` registers one version per seed of every policy (its seed in
     ``metadata.seed``); the service resolves policies by alias, so evaluating seed *s* needs an
-    alias per seed. With ``plan``, only versions that plan trained count (``metadata.plan.name``).
-    Deprecated versions are passed over.
+    alias per seed. The trainer sets ``seed-<s>`` as it registers, so this matters where another
+    plan has trained the same policies since, or for versions registered before it did. With
+    ``plan``, only versions that plan trained count (``metadata.plan.name``). Deprecated versions
+    are passed over.
     """
     newest: dict[tuple[str, int], PolicyVersion] = {}
     token = None

@@ -115,8 +115,8 @@ ProgressHook = Callable[[str, str, dict[str, Any]], None]
 def plan_alias(plan: Plan, job: JobSpec) -> str | None:
     """The alias a job's version takes: the plan's ``alias`` for the plan's first seed, the one the
     zoo ships, and none for the others. Moving it with every seed would leave ``production`` on
-    whichever seed registered last (seeds train in any order, over several ``--only`` runs); the
-    other seeds are found by their ``seed`` metadata (``trainer.evaluate.alias_training_seeds``)."""
+    whichever seed registered last (seeds train in any order, over several ``--only`` runs). Every
+    version also takes its seed's alias, ``seed-<s>`` (``trainer.jobs``)."""
     return plan.alias if job.seed == plan.seeds[0] else None
 
 

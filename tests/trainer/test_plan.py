@@ -95,9 +95,10 @@ def test_tiny_plan_end_to_end_then_everything_is_skipped(database_url: str, tmp_
     store.close()
 
 
-def test_the_plan_alias_stays_on_the_first_seed_whichever_seed_trains_last(tmp_path: Path) -> None:
+def test_the_plan_alias_stays_on_the_first_seed_and_each_version_takes_its_seeds(tmp_path: Path) -> None:
     # Seeds 1 and 2 first, in one run, then seed 0 in a second run, then seed 3: production is on
-    # seed 0's version from the moment it exists, and no other seed's version ever holds it.
+    # seed 0's version from the moment it exists, no other seed's version ever holds it, and each
+    # version is reachable by its seed's alias.
     url = f"sqlite:///{tmp_path}/s.sqlite"
     store = _store(url, tmp_path)
     plan = parse_plan(tomllib.loads(TINY.read_text()) | {"seeds": [0, 1, 2, 3]})
@@ -106,16 +107,17 @@ def test_the_plan_alias_stays_on_the_first_seed_whichever_seed_trains_last(tmp_p
         return run_plan(plan, database_url=url, artifact_root=str(tmp_path / "artifacts"),
                         executor=InlineExecutor(), out_dir=tmp_path / "run", only=only)
 
-    def holders() -> dict[int, tuple[str, ...]]:
-        return {v.metadata["seed"]: v.aliases for v in store.list_versions(limit=100).items}
+    def holders() -> dict[int, list[str]]:
+        return {v.metadata["seed"]: sorted(v.aliases) for v in store.list_versions(limit=100).items}
 
     assert run(["task/a0/seed1", "task/a0/seed2"]).ok
-    assert holders() == {1: (), 2: ()}
+    assert holders() == {1: ["seed-1"], 2: ["seed-2"]}
     assert run(["task/a0/seed0"]).ok
-    assert holders() == {0: ("production",), 1: (), 2: ()}
+    assert holders() == {0: ["production", "seed-0"], 1: ["seed-1"], 2: ["seed-2"]}
     assert run(["task/a0/seed3"]).ok
-    assert holders() == {0: ("production",), 1: (), 2: (), 3: ()}
+    assert holders() == {0: ["production", "seed-0"], 1: ["seed-1"], 2: ["seed-2"], 3: ["seed-3"]}
     assert store.get_version("particle/task/a0:production").metadata["seed"] == 0
+    assert store.get_version("particle/task/a0:seed-2").metadata["seed"] == 2
     store.close()
 
 
