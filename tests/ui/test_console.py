@@ -179,7 +179,8 @@ def test_pages_need_a_token_and_list_the_fresh_policy_with_its_curves(
     browser.get(f"{base}/ui/audit?action=alias.set&subject=particle/task")
     subjects = {row.find_elements(By.TAG_NAME, "td")[4].text
                 for row in browser.find_elements(By.CSS_SELECTOR, "table.audit tbody tr")}
-    assert subjects == {"particle/task/a0:production", "particle/task/e4:production"}
+    # The tiny plan's one seed: each task version took the plan's alias and its seed's.
+    assert subjects == {f"particle/task/{g}:{a}" for g in ("a0", "e4") for a in ("production", "seed-0")}
 
 
 def test_plays_ten_steps_of_a_cooking_episode_and_the_weights_change(
