@@ -192,8 +192,6 @@ def evaluate(store: PolicyStore, scenario: Scenario, *, methods: Sequence[str] =
     return results
 
 
-
-
 def alias_training_seeds(store: PolicyStore, env: str, *, plan: str | None = None,
                          actor: str = "evaluate") -> list[int]:
     """Point ``seed-<s>`` at each policy's newest version trained with seed *s*; the seeds found.

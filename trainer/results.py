@@ -290,17 +290,16 @@ def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str 
     for policy in store.list_policies(env=env):
         if policies is not None and (policy.kind.value, policy.goal) not in policies:
             continue
-        charged: list[tuple[str, PolicyVersion | None]] = []
+        charged: list[tuple[str, PolicyVersion]] = []
         if partners is not None and policy.kind.value == "task":
-            charged.append(("partners", _aliased(store, policy.name, partners)))
+            partner = _aliased(store, policy.name, partners)
+            if partner is not None:
+                charged.append(("partners", partner))
         for seed in seeds:
             v = _aliased(store, policy.name, SEED_ALIAS.format(seed))
-            if v is not None and plan is not None and (v.metadata.get("plan") or {}).get("name") != plan:
-                v = None
-            charged.append((policy.kind.value, v))
+            if v is not None and (plan is None or (v.metadata.get("plan") or {}).get("name") == plan):
+                charged.append((policy.kind.value, v))
         for kind, v in charged:
-            if v is None:
-                continue
             wall = _cpu_seconds(v.metadata)
             total += wall
             versions += 1
