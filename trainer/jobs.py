@@ -22,7 +22,6 @@ from trainer import curves, envs
 from trainer.architecture import paper_spec
 from trainer.calibration import CalibrationConfig, calibrate_critic
 from trainer.checkpoint import Checkpoint
-from trainer.config import SEED_ALIAS
 from trainer.goal_inference import GIConfig, record_episodes, train_goal_inference
 from trainer.joint import joint_cost, joint_view, parse_combination, train_joint
 from trainer.ppo import PPOConfig, TrainResult
@@ -75,7 +74,8 @@ class RunContext:
     out_dir: str
     code_revision: str
     actor: str
-    alias: str | None
+    aliases: tuple[str, ...] = ()
+    """The aliases the job's version takes (``trainer.runner.version_aliases``)."""
     inputs: dict[str, str] = field(default_factory=dict)
     """Goal → exact task-policy ref (``env/task/goal@N``) of every goal the job needs."""
     checkpoint_dir: str | None = None
@@ -303,7 +303,7 @@ def _register(store: PolicyStore, job: JobSpec, ctx: RunContext, spec: dict[str,
         job.env, job.kind, "" if job.kind == "goal_inference" else job.goal,
         encode_safetensors(tensors), spec, actor=ctx.actor, metadata=_json_safe(meta),
         trained_against=sorted(ctx.inputs.values()),
-        aliases=[SEED_ALIAS.format(job.seed)] + ([ctx.alias] if ctx.alias else []),
+        aliases=list(ctx.aliases),
     )
     png_path = Path(ctx.out_dir) / f"{_safe_name(job.id)}.png"
     png = curves.draw(meta["curves"], f"{version.ref} ({job.id})", png_path)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from trainer.config import SEED_ALIAS
 from trainer.executors import Executor
 from trainer.jobs import JobSpec, RunContext, find_existing
 from trainer.plan import Plan, PlanError, batches, select_jobs
@@ -112,12 +113,15 @@ ProgressHook = Callable[[str, str, dict[str, Any]], None]
 """(job id, event: skipped | started | progress | finished | failed, details)."""
 
 
-def plan_alias(plan: Plan, job: JobSpec) -> str | None:
-    """The alias a job's version takes: the plan's ``alias`` for the plan's first seed, the one the
-    zoo ships, and none for the others. Moving it with every seed would leave ``production`` on
-    whichever seed registered last (seeds train in any order, over several ``--only`` runs). Every
-    version also takes its seed's alias, ``seed-<s>`` (``trainer.jobs``)."""
-    return plan.alias if job.seed == plan.seeds[0] else None
+def version_aliases(plan: Plan, job: JobSpec) -> tuple[str, ...]:
+    """The aliases a job's version takes: its seed's, ``seed-<s>``, and for the plan's first seed,
+    the one the zoo ships, the plan's ``alias`` too. Moving the plan's alias with every seed would
+    leave ``production`` on whichever seed registered last (seeds train in any order, over several
+    ``--only`` runs)."""
+    seed_alias = SEED_ALIAS.format(job.seed)
+    if plan.alias and job.seed == plan.seeds[0]:
+        return (seed_alias, plan.alias)
+    return (seed_alias,)
 
 
 def run_plan(
@@ -169,7 +173,7 @@ def run_plan(
             report.failed[job_id] = (f"its input {', '.join(row['waits_for'])} is not in the store "
                                      "and is not trained by this run (--only)")
             notify(job_id, "failed", {"error": report.failed[job_id]})
-    base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor, plan.alias,
+    base = RunContext(database_url, artifact_root, str(out_dir), code_revision(), actor,
                       checkpoint_dir=None if checkpoint_dir is None else str(checkpoint_dir),
                       checkpoint_every_s=checkpoint_every_s, device=device or plan.device)
     # The seeds of one job go together when the executor can (``submit_batch``); a group is
@@ -194,7 +198,7 @@ def run_plan(
                 elif all(d in done for job in group for d in deps[job.id]):
                     groups.remove(group)
                     ctxs = [replace(base, inputs={plan.job(d).goal: done[d] for d in deps[job.id]},
-                                    alias=plan_alias(plan, job))
+                                    aliases=version_aliases(plan, job))
                             for job in group]
                     for job in group:
                         notify(job.id, "started", {"episodes": job.episodes, "seed_batch": len(group)})
