@@ -42,20 +42,25 @@ from trainer.evaluate import (
     evaluate_training_seeds,
     trained_world,
 )
-from trainer.results import SCENARIOS
+from trainer.results import SCENARIOS, per_seed_means
 from trainer.runner import code_revision
 
 METHODS = ("entropy", "equal", "task")
 VARIANTS = {"leaves": {}, "stays": {"stay_after_delivery": True}}
 
 
-def _column(results: list[EpisodeResult], method: str, metric: str,
-            seeds: list[int] | None = None) -> list[float]:
-    """A method's metric per episode, or with ``seeds``, its mean per training seed."""
-    values = [(r.seed, float(getattr(r, metric))) for r in results if r.method == method]
-    if seeds is None:
-        return [v for _, v in values]
-    return [float(np.nanmean([v for s, v in values if s == seed])) for seed in seeds]
+COLUMNS = ("focal_completed", "others_completed", "team_reward", "focal_reward", "steps",
+           "mean_task_weight")
+
+
+def _columns(results: list[EpisodeResult], seeds: list[int] | None) -> dict[str, dict[str, list[float]]]:
+    """Method → metric → its values per episode, or with ``seeds``, its mean per training seed
+    (``trainer.results.per_seed_means``, what ``coexist results`` tests on)."""
+    by_method = {m: [r for r in results if r.method == m] for m in METHODS}
+    if seeds is not None:
+        return {m: per_seed_means(found, seeds)["per_seed"] for m, found in by_method.items()}
+    return {m: {metric: [float(getattr(r, metric)) for r in found] for metric in COLUMNS}
+            for m, found in by_method.items()}
 
 
 def play(store: PolicyStore, episodes: int, *, seed: int = 0,
@@ -98,26 +103,24 @@ def figures(played: dict[str, list[EpisodeResult]], walls: dict[str, float], *, 
         "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "wall_time_s": walls,
         "episodes": {name: len(results) for name, results in played.items()},
         "metrics": {}, "tests": {}}
-    for name, results in played.items():
+    columns = {name: _columns(results, unit) for name, results in played.items()}
+    for name, by_method in columns.items():
         for method in METHODS:
             out["metrics"][f"{name}/{method}"] = {
-                metric: stats.mean_ci(_column(results, method, metric, unit)).to_dict()
-                for metric in ("focal_completed", "others_completed", "team_reward", "focal_reward",
-                               "steps", "mean_task_weight")}
+                metric: stats.mean_ci(by_method[method][metric]).to_dict() for metric in COLUMNS}
     for method in METHODS:  # staying against leaving, per method
         for metric in ("others_completed", "focal_completed", "team_reward"):
-            test = stats.welch(_column(played["stays"], method, metric, unit),
-                               _column(played["leaves"], method, metric, unit))
+            test = stats.welch(columns["stays"][method][metric], columns["leaves"][method][metric])
             out["tests"][f"{method}: stays − leaves, {metric}"] = test.to_dict()
     for name in VARIANTS:  # blending against the task policy alone and against equal weights
         for other in ("task", "equal"):
             for metric in ("others_completed", "focal_completed", "team_reward"):
-                test = stats.welch(_column(played[name], "entropy", metric, unit),
-                                   _column(played[name], other, metric, unit))
+                test = stats.welch(columns[name]["entropy"][metric], columns[name][other][metric])
                 out["tests"][f"{name}: entropy − {other}, {metric}"] = test.to_dict()
-    # How much of a step the task policy keeps under entropy blending (w_t), per variant.
-    out["mean_task_weight"] = {name: float(np.nanmean(_column(played[name], "entropy", "mean_task_weight")))
-                               for name in VARIANTS}
+    # How much of a step the task policy keeps under entropy blending (w_t), per variant, over episodes.
+    out["mean_task_weight"] = {
+        name: float(np.nanmean([r.mean_task_weight for r in played[name] if r.method == "entropy"]))
+        for name in VARIANTS}
     return out
 
 
@@ -135,7 +138,9 @@ def run(zoo: Path, episodes: int, seed: int) -> dict[str, Any]:
 
 
 def run_training_seeds(store: PolicyStore, episodes: int, training_seeds: list[int]) -> dict[str, Any]:
-    """The store's policies of ``training_seeds`` (two or more) under the paper's protocol."""
+    """The store's policies of ``training_seeds`` (two or more) under the paper's protocol. Like
+    ``coexist results --plan cooking``, it first points each policy's ``seed-<s>`` alias at the
+    cooking plan's newest version of seed *s* (``alias_training_seeds``)."""
     if len(training_seeds) < 2:
         raise ValueError("--training-seeds needs two or more seeds (each seed's partners are the next's)")
     found = alias_training_seeds(store, "cooking", plan="cooking")

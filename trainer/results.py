@@ -308,7 +308,7 @@ def training_cost(store: PolicyStore, env: str, seeds: Sequence[int], plan: str 
             "cpu_hours_by_kind": {k: round(v / 3600, 3) for k, v in sorted(by_kind.items())}}
 
 
-def _per_seed(results: Sequence[EpisodeResult], seeds: Sequence[int]) -> dict[str, Any]:
+def per_seed_means(results: Sequence[EpisodeResult], seeds: Sequence[int]) -> dict[str, Any]:
     """One method's episodes reduced to per-training-seed means (what every test runs on)."""
     def mean(values: list[float]) -> float:
         kept = [v for v in values if not math.isnan(v)]
@@ -438,7 +438,7 @@ def measure(store: PolicyStore, keys: Sequence[str], out_dir: Path, *, plan: str
             "when": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": code_revision(),
             "wall_time_s": round(wall, 1), "episodes": len(results),
             "episodes_per_s": round(len(results) / wall, 1) if wall > 0 else None,
-            "methods": {m: _per_seed([r for r in results if r.method == m], use) for m in methods},
+            "methods": {m: per_seed_means([r for r in results if r.method == m], use) for m in methods},
             "missing_methods": missing,
         }
         link = _speed_link(results)
